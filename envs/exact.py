@@ -1,0 +1,125 @@
+"""Exact-model utilities for small deterministic environments over flat state indices.
+
+An :class:`ExactModel` holds the full transition table of a deterministic environment so that
+tests and benchmarks can compute ground truth (optimal values, the exact return of a policy)
+with vectorized numpy instead of sampling episodes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Union
+
+import numpy as np
+
+#: A policy is either a table ``int[S]`` (action per flat state) or a callable mapping an
+#: ``int64[N, n_features]`` feature array to ``N`` actions.
+Policy = Union[np.ndarray, Callable[[np.ndarray], np.ndarray]]
+
+
+@dataclass
+class ExactModel:
+    """The true model of a deterministic environment over flat state indices."""
+
+    nvec: tuple[int, ...]
+    """Feature cardinalities; flat index = ``np.ravel_multi_index(features, nvec)``."""
+    next_state: np.ndarray
+    """``int64[S, A]``: flat successor of taking action ``a`` in flat state ``s``."""
+    reward: np.ndarray
+    """``float64[S, A]``: reward of taking action ``a`` in flat state ``s``."""
+    terminated: np.ndarray
+    """``bool[S, A]``: whether taking action ``a`` in ``s`` ends the episode (successor is then ignored)."""
+    initial_states: np.ndarray
+    """``int64[K]``: flat start states, weighted uniformly."""
+
+    def __post_init__(self) -> None:
+        """Normalise dtypes and check that the table shapes agree with ``nvec``."""
+        self.nvec = tuple(int(n) for n in self.nvec)
+        self.next_state = np.asarray(self.next_state, dtype=np.int64)
+        self.reward = np.asarray(self.reward, dtype=np.float64)
+        self.terminated = np.asarray(self.terminated, dtype=bool)
+        self.initial_states = np.asarray(self.initial_states, dtype=np.int64).reshape(-1)
+        n_states = int(np.prod(self.nvec))
+        shape = self.next_state.shape
+        if len(shape) != 2 or shape[0] != n_states:
+            raise ValueError(f"next_state must have shape [{n_states}, A], got {shape}")
+        if self.reward.shape != shape or self.terminated.shape != shape:
+            raise ValueError(
+                f"reward {self.reward.shape} and terminated {self.terminated.shape} must match next_state {shape}"
+            )
+
+    @property
+    def n_states(self) -> int:
+        """Number of flat states ``S`` (product of ``nvec``)."""
+        return self.next_state.shape[0]
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions ``A``."""
+        return self.next_state.shape[1]
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        """Feature vectors ``int64[N, n_features]`` of flat ``states`` (the observation the env would emit)."""
+        return np.stack(np.unravel_index(np.asarray(states, dtype=np.int64), self.nvec), axis=-1).astype(np.int64)
+
+    def flat(self, features: np.ndarray) -> np.ndarray:
+        """Flat indices of feature vectors ``[..., n_features]`` (inverse of :meth:`features`)."""
+        features = np.asarray(features, dtype=np.int64)
+        return np.ravel_multi_index(tuple(np.moveaxis(features, -1, 0)), self.nvec)
+
+    def q_values(self, values: np.ndarray) -> np.ndarray:
+        """One-step lookahead ``float64[S, A]``: reward plus ``values`` of the successor unless terminated."""
+        return self.reward + np.where(self.terminated, 0.0, values[self.next_state])
+
+    def optimal_values(self, horizon: int = 1000) -> np.ndarray:
+        """Optimal undiscounted return ``float64[S]`` within ``horizon`` steps, by finite-horizon value iteration.
+
+        Iteration stops early once the values reach a fixed point (every further backup would return
+        the same values, so the result equals the full-horizon one).
+        """
+        values = np.zeros(self.n_states, dtype=np.float64)
+        for _ in range(int(horizon)):
+            new_values = self.q_values(values).max(axis=1)
+            if np.array_equal(new_values, values):
+                break
+            values = new_values
+        return values
+
+    def greedy_policy(self, values: np.ndarray | None = None, horizon: int = 1000) -> np.ndarray:
+        """Action table ``int64[S]`` greedy w.r.t. ``values`` (default: the optimal values), ties to the lowest action."""
+        if values is None:
+            values = self.optimal_values(horizon)
+        return self.q_values(values).argmax(axis=1).astype(np.int64)
+
+    def evaluate(self, policy: Policy, horizon: int = 1000) -> np.ndarray:
+        """Undiscounted return ``float64[K]`` of following ``policy`` for at most ``horizon`` steps from each initial state.
+
+        All starts are rolled out at once; only still-running episodes are advanced (and passed to a
+        callable policy), and the loop stops as soon as every episode has terminated.
+        """
+        table = None
+        if not callable(policy):
+            table = np.asarray(policy, dtype=np.int64).reshape(-1)
+            if table.shape[0] != self.n_states:
+                raise ValueError(f"policy table must have {self.n_states} entries, got {table.shape[0]}")
+        returns = np.zeros(self.initial_states.shape[0], dtype=np.float64)
+        alive = np.arange(self.initial_states.shape[0])  # episode ids still running
+        states = self.initial_states.copy()  # their current flat states
+        for _ in range(int(horizon)):
+            if alive.size == 0:
+                break
+            if table is not None:
+                actions = table[states]
+            else:
+                actions = np.asarray(policy(self.features(states)), dtype=np.int64).reshape(-1)
+                if actions.shape[0] != states.shape[0]:
+                    raise ValueError(f"policy returned {actions.shape[0]} actions for {states.shape[0]} states")
+            returns[alive] += self.reward[states, actions]
+            running = ~self.terminated[states, actions]
+            states = self.next_state[states, actions][running]
+            alive = alive[running]
+        return returns
+
+    def optimal_mean_return(self, horizon: int = 1000) -> float:
+        """Mean optimal return over ``initial_states`` (the best achievable mean episode return)."""
+        return float(self.optimal_values(horizon)[self.initial_states].mean())

@@ -1,0 +1,414 @@
+"""The robot pickup-and-place benchmark: the 10x10 taxi domain of Diuk, Cohen & Littman (2008)."""
+
+from __future__ import annotations
+
+from contextlib import closing
+from io import StringIO
+from typing import TYPE_CHECKING, Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces, utils
+
+from .exact import ExactModel
+
+if TYPE_CHECKING:  # pragma: no cover
+    from sb3_csrl.hierarchy import Hierarchy
+
+WIDTH = 10
+HEIGHT = 10
+N_CELLS = WIDTH * HEIGHT
+
+#: Observation features, in observation order, with their cardinalities.
+FEATURES = {"robot": N_CELLS, "object": 8, "held": 2, "destination": 8}
+NVEC = tuple(FEATURES.values())
+
+#: Action names; the position in the list is the environment's action id.
+ACTION_NAMES = ["north", "south", "east", "west", "pickup", "putdown"]
+NORTH, SOUTH, EAST, WEST, PICKUP, PUTDOWN = range(6)
+MOVES = (NORTH, SOUTH, EAST, WEST)
+_DELTAS = {NORTH: (0, 1), SOUTH: (0, -1), EAST: (1, 0), WEST: (-1, 0)}
+
+#: Landmarks in index order: (letter, (x, y)).
+LANDMARKS = [
+    ("Y", (0, 1)),
+    ("R", (0, 9)),
+    ("G", (5, 9)),
+    ("B", (4, 0)),
+    ("W", (3, 6)),
+    ("M", (6, 5)),
+    ("C", (8, 9)),
+    ("P", (9, 0)),
+]
+LANDMARK_LETTERS = [letter for letter, _ in LANDMARKS]
+#: Cell index (``y * 10 + x``) of every landmark, in landmark order.
+LANDMARK_CELLS = np.array([y * WIDTH + x for _, (x, y) in LANDMARKS], dtype=np.int64)
+
+#: Cells (x, y) with a wall on their east side: it blocks (x, y) <-> (x + 1, y).
+EAST_WALLS = frozenset(
+    [(0, y) for y in range(0, 4)]
+    + [(2, y) for y in range(6, 10)]
+    + [(3, y) for y in range(0, 4)]
+    + [(5, y) for y in range(4, 8)]
+    + [(7, y) for y in range(0, 4)]
+    + [(7, y) for y in range(6, 10)]
+)
+
+REWARD_STEP = -1.0
+REWARD_DELIVER = 20.0
+REWARD_ILLEGAL = -10.0
+
+
+def cell_index(x: int, y: int) -> int:
+    """Cell index of (x, y): ``y * 10 + x``."""
+    return y * WIDTH + x
+
+
+def cell_xy(cell: int) -> tuple[int, int]:
+    """(x, y) of a cell index."""
+    return int(cell) % WIDTH, int(cell) // WIDTH
+
+
+def _build_next_cell() -> np.ndarray:
+    """Table ``int64[100, 4]`` of the robot's cell after each move (walls and border keep it in place)."""
+    table = np.empty((N_CELLS, len(MOVES)), dtype=np.int64)
+    for cell in range(N_CELLS):
+        x, y = cell_xy(cell)
+        for a in MOVES:
+            dx, dy = _DELTAS[a]
+            nx, ny = x + dx, y + dy
+            blocked = not (0 <= nx < WIDTH and 0 <= ny < HEIGHT)
+            blocked = blocked or (a == EAST and (x, y) in EAST_WALLS) or (a == WEST and (nx, ny) in EAST_WALLS)
+            table[cell, a] = cell if blocked else cell_index(nx, ny)
+    return table
+
+
+#: ``NEXT_CELL[cell, move]``: the robot's cell after a move action (0..3).
+NEXT_CELL = _build_next_cell()
+_NEXT_CELL_LIST = NEXT_CELL.tolist()  # plain lists: faster scalar look-ups in step()
+_LANDMARK_CELLS_LIST = LANDMARK_CELLS.tolist()
+
+
+def _build_map() -> list[str]:
+    """ASCII map rows, north (y=9) at the top: ``|`` is a wall, ``:`` a free passage."""
+    letters = {xy: letter for letter, xy in LANDMARKS}
+    border = "+" + "-" * (2 * WIDTH - 1) + "+"
+    rows = [border]
+    for y in range(HEIGHT - 1, -1, -1):
+        row = "|"
+        for x in range(WIDTH):
+            row += letters.get((x, y), " ")
+            if x < WIDTH - 1:
+                row += "|" if (x, y) in EAST_WALLS else ":"
+        rows.append(row + "|")
+    rows.append(border)
+    return rows
+
+
+MAP = _build_map()
+
+
+class PickupPlaceEnv(gym.Env):
+    """
+    A robot moves on a 10x10 grid to pick up an object at one landmark and put it down at another.
+
+    ## Description
+    This is the 10x10 taxi domain of Diuk, Cohen & Littman (2008) [<a href="#pp_ref1">1</a>],
+    used as the robot pickup-and-place benchmark of CSRL (Li, Narayan & Leong, 2017)
+    [<a href="#pp_ref2">2</a>]. There are eight landmarks (Y, R, G, B, W, M, C, P). The object
+    starts at one landmark and must be delivered to another one, the destination. The robot starts
+    in a random cell, must move to the object, pick it up, carry it to the destination and put it
+    down there. The episode ends when the object is put down at the destination.
+
+    All dynamics are deterministic. The state is factored into four discrete features (robot cell,
+    object landmark, held flag, destination landmark) whose true dynamic Bayesian network is given
+    by :func:`pickup_place_dbn`, and :meth:`exact_model` returns the full transition table.
+
+    ## Map
+
+        +-------------------+
+        |R: : | : :G: : |C: |      y = 9
+        | : : | : : : : | : |
+        | : : | : : | : | : |
+        | : : |W: : | : | : |
+        | : : : : : |M: : : |
+        | : : : : : | : : : |
+        | | : : | : : : | : |
+        | | : : | : : : | : |
+        |Y| : : | : : : | : |
+        | | : : |B: : : | :P|      y = 0
+        +-------------------+
+        x = 0 ............. 9
+
+    Cells are ``(x, y)`` with ``x`` from west (0) to east (9) and ``y`` from south (0) to north (9);
+    the cell index is ``y * 10 + x``. A ``|`` is a wall: it blocks moving between the two cells it
+    separates in both directions; ``:`` is a free passage. Walls are on the east side of the cells
+    ``x=0, y=0..3``; ``x=2, y=6..9``; ``x=3, y=0..3``; ``x=5, y=4..7``; ``x=7, y=0..3`` and
+    ``x=7, y=6..9``. The outer border blocks too.
+
+    Landmarks (index: letter (x, y)): 0: Y (0, 1), 1: R (0, 9), 2: G (5, 9), 3: B (4, 0),
+    4: W (3, 6), 5: M (6, 5), 6: C (8, 9), 7: P (9, 0).
+
+    ## Action Space
+    The action space is `Discrete(6)`:
+
+    - 0: north (y + 1)
+    - 1: south (y - 1)
+    - 2: east (x + 1)
+    - 3: west (x - 1)
+    - 4: pickup the object
+    - 5: putdown the object
+
+    The names are in ``ACTION_NAMES``. Moving into a wall or the border leaves the robot in place.
+
+    ## Observation Space
+    The observation is a `MultiDiscrete([100, 8, 2, 8])` int64 vector of four features (names and
+    cardinalities in ``FEATURES``), in this order:
+
+    - ``robot``: the robot's cell index ``y * 10 + x`` (0..99)
+    - ``object``: the landmark where the object lies, or where it was picked up while it is held (0..7)
+    - ``held``: 1 if the robot holds the object, else 0
+    - ``destination``: the landmark where the object must be put down (0..7)
+
+    The ``object`` feature never changes during an episode (picking up sets ``held`` only, putting
+    down clears it), so it never depends on the destination. The flat index of a state, used by
+    :meth:`exact_model`, is ``np.ravel_multi_index(obs, (100, 8, 2, 8))`` (12,800 states).
+
+    ## Rewards
+    - -1 for every move (also one blocked by a wall) and for a successful pickup.
+    - +20 for putting the object down at the destination (which ends the episode).
+    - -10 for a pickup or putdown in a wrong state (pickup while holding or away from the object;
+      putdown while not holding or away from the destination). The state is then unchanged.
+
+    ## Starting State
+    The robot starts in a uniformly random cell (100), the object at a uniformly random landmark
+    (8), not held, and the destination uniformly among the 7 other landmarks: 5,600 start states.
+
+    ## Episode End
+    - Termination: the object is put down at the destination.
+    - Truncation: after 1000 steps when made with ``gymnasium.make("CSRL/PickupPlace-v0")``
+      (a `TimeLimit` applied at registration; the bare class has no step cap).
+
+    ## Information
+    ``reset`` and ``step`` return an empty info dict (kept cheap for fast benchmarks).
+
+    ## Arguments
+
+    ```python
+    import gymnasium as gym
+    import csrl_envs  # registers the environment
+    env = gym.make("CSRL/PickupPlace-v0", render_mode="ansi")
+    ```
+
+    `render_mode=None`: ``"ansi"`` makes :meth:`render` return a text picture of the grid: the
+    robot's cell is highlighted (yellow, green while holding the object), the object's landmark is
+    blue and bold while not held, the destination magenta, followed by a status line.
+
+    ``reset(options={"state": [robot, object, held, destination]})`` starts from a given state
+    instead of a random one (for tests and evaluations).
+
+    ## References
+    <a id="pp_ref1"></a>[1] C. Diuk, A. Cohen and M. L. Littman, "An Object-Oriented Representation
+    for Efficient Reinforcement Learning," ICML 2008, doi: 10.1145/1390156.1390187.
+
+    <a id="pp_ref2"></a>[2] Y. Li, A. Narayan and T.-Y. Leong, "An Efficient Approach to Model-Based
+    Hierarchical Reinforcement Learning," AAAI 2017.
+
+    ## Version History
+    * v0: Initial version release
+    """
+
+    metadata = {"render_modes": ["ansi"], "render_fps": 4}
+
+    def __init__(self, render_mode: str | None = None):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.observation_space = spaces.MultiDiscrete(NVEC, dtype=np.int64)
+        self.action_space = spaces.Discrete(len(ACTION_NAMES))
+        self.robot = 0
+        self.object = 0
+        self.held = 0
+        self.destination = 1
+        self.last_action: int | None = None
+
+    # -- state access --------------------------------------------------------------------
+
+    def _obs(self) -> np.ndarray:
+        """The current observation (a fresh array)."""
+        return np.array((self.robot, self.object, self.held, self.destination), dtype=np.int64)
+
+    def get_state(self) -> np.ndarray:
+        """The current state as a feature vector (same as the observation)."""
+        return self._obs()
+
+    def set_state(self, state: Any) -> None:
+        """Set the state from a feature vector ``[robot, object, held, destination]`` (checked against the space)."""
+        values = np.asarray(state, dtype=np.int64).reshape(-1)
+        if values.shape != (4,) or not self.observation_space.contains(values):
+            raise ValueError(f"invalid state {state!r}: must lie in {self.observation_space}")
+        self.robot, self.object, self.held, self.destination = (int(v) for v in values)
+
+    # -- gymnasium API -------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Sample a start state (or use ``options["state"]``) and return ``(obs, {})``."""
+        super().reset(seed=seed)
+        if options is not None and options.get("state") is not None:
+            self.set_state(options["state"])
+        else:
+            rng = self.np_random
+            self.robot = int(rng.integers(N_CELLS))
+            self.object = int(rng.integers(len(LANDMARKS)))
+            dest = int(rng.integers(len(LANDMARKS) - 1))
+            self.destination = dest + (dest >= self.object)  # uniform over the other 7 landmarks
+            self.held = 0
+        self.last_action = None
+        return self._obs(), {}
+
+    def step(self, action):
+        """Apply one action; returns ``(obs, reward, terminated, truncated=False, {})``."""
+        a = int(action)
+        terminated = False
+        if a < 4:
+            self.robot = _NEXT_CELL_LIST[self.robot][a]
+            reward = REWARD_STEP
+        elif a == PICKUP:
+            if self.held == 0 and self.robot == _LANDMARK_CELLS_LIST[self.object]:
+                self.held = 1
+                reward = REWARD_STEP
+            else:
+                reward = REWARD_ILLEGAL
+        elif a == PUTDOWN:
+            if self.held == 1 and self.robot == _LANDMARK_CELLS_LIST[self.destination]:
+                self.held = 0  # the object feature stays where it was picked up
+                reward = REWARD_DELIVER
+                terminated = True
+            else:
+                reward = REWARD_ILLEGAL
+        else:
+            raise ValueError(f"invalid action {action!r}: must be in 0..5")
+        self.last_action = a
+        return self._obs(), reward, terminated, False, {}
+
+    def render(self):
+        """The ansi picture of the grid (``None`` with a warning when ``render_mode`` is None)."""
+        if self.render_mode is None:
+            gym.logger.warn(
+                "You are calling render method without specifying any render mode. "
+                'You can specify the render_mode at initialization, e.g. PickupPlaceEnv(render_mode="ansi")'
+            )
+            return None
+        return self._render_text()
+
+    def _render_text(self) -> str:
+        """Text picture: map with the robot, object and destination highlighted, plus a status line."""
+        out = [list(row) for row in MAP]
+
+        def pos(cell: int) -> tuple[int, int]:
+            x, y = cell_xy(cell)
+            return 1 + (HEIGHT - 1 - y), 1 + 2 * x
+
+        di, dj = pos(_LANDMARK_CELLS_LIST[self.destination])
+        out[di][dj] = utils.colorize(out[di][dj], "magenta")
+        if not self.held:
+            oi, oj = pos(_LANDMARK_CELLS_LIST[self.object])
+            out[oi][oj] = utils.colorize(out[oi][oj], "blue", bold=True)
+        ri, rj = pos(self.robot)
+        plain = MAP[ri][rj]
+        marker = plain if plain != " " else ("#" if self.held else "@")
+        out[ri][rj] = utils.colorize(marker, "green" if self.held else "yellow", highlight=True)
+
+        x, y = cell_xy(self.robot)
+        where = "held" if self.held else f"at {LANDMARK_LETTERS[self.object]}"
+        status = (
+            f"robot ({x}, {y}) | object {where} (from {LANDMARK_LETTERS[self.object]}) | "
+            f"destination {LANDMARK_LETTERS[self.destination]}"
+        )
+        if self.last_action is not None:
+            status += f" | last action: {ACTION_NAMES[self.last_action]}"
+        with closing(StringIO()) as outfile:
+            outfile.write("\n".join("".join(row) for row in out) + "\n")
+            outfile.write(status + "\n")
+            return outfile.getvalue()
+
+    # -- exact model ---------------------------------------------------------------------
+
+    def exact_model(self) -> ExactModel:
+        """The true transition table over all 12,800 feature vectors (vectorized; independent of the current state)."""
+        return pickup_place_exact_model()
+
+
+def pickup_place_exact_model() -> ExactModel:
+    """Build the :class:`ExactModel` of the pickup-and-place domain with numpy (one pass per action)."""
+    n_states = int(np.prod(NVEC))
+    robot, obj, held, dest = np.unravel_index(np.arange(n_states, dtype=np.int64), NVEC)
+    n_actions = len(ACTION_NAMES)
+    next_state = np.empty((n_states, n_actions), dtype=np.int64)
+    reward = np.empty((n_states, n_actions), dtype=np.float64)
+    terminated = np.zeros((n_states, n_actions), dtype=bool)
+    for a in range(n_actions):
+        new_robot, new_held = robot, held
+        if a in MOVES:
+            new_robot = NEXT_CELL[robot, a]
+            reward[:, a] = REWARD_STEP
+        elif a == PICKUP:
+            ok = (held == 0) & (robot == LANDMARK_CELLS[obj])
+            new_held = np.where(ok, 1, held)
+            reward[:, a] = np.where(ok, REWARD_STEP, REWARD_ILLEGAL)
+        else:  # PUTDOWN
+            ok = (held == 1) & (robot == LANDMARK_CELLS[dest])
+            new_held = np.where(ok, 0, held)
+            reward[:, a] = np.where(ok, REWARD_DELIVER, REWARD_ILLEGAL)
+            terminated[:, a] = ok
+        next_state[:, a] = np.ravel_multi_index((new_robot, obj, new_held, dest), NVEC)
+    # Start states: held = 0 and object != destination, any robot cell.
+    initial = np.flatnonzero((held == 0) & (obj != dest))
+    return ExactModel(NVEC, next_state, reward, terminated, initial)
+
+
+def pickup_place_dbn() -> dict[str, dict[str, list[str]]]:
+    """The true DBN: for each action name, feature -> the features its next value depends on."""
+    own = {f: [f] for f in FEATURES}
+    dbn = {name: dict(own) for name in ACTION_NAMES[:4]}
+    dbn["pickup"] = {**own, "held": ["robot", "object", "held"]}
+    dbn["putdown"] = {**own, "held": ["robot", "destination", "held"]}
+    return {a: {f: list(p) for f, p in d.items()} for a, d in dbn.items()}
+
+
+def pickup_place_hierarchy() -> Hierarchy:
+    """The CSRL hierarchy of the paper (Fig. 4): root -> {get, put}, both sharing the navigate fragment."""
+    from sb3_csrl.hierarchy import Fragment, Hierarchy, Task
+
+    return Hierarchy(
+        features=FEATURES,
+        actions=ACTION_NAMES,
+        nodes=[
+            Task(
+                "get",
+                features=["robot", "object", "held"],
+                actions=["pickup"],
+                input={"held": 0},
+                goal={"held": 1},
+                children=["navigate"],
+            ),
+            Task(
+                "put",
+                features=["robot", "held", "destination"],
+                actions=["putdown"],
+                input={"held": 1},
+                goal={"held": 0},
+                children=["navigate"],
+            ),
+            Fragment("navigate", features=["robot", "held"], actions=["north", "south", "east", "west"]),
+        ],
+        root=["get", "put"],
+        r_max=REWARD_DELIVER,
+    )
+
+
+def make_pickup_place(**kwargs: Any) -> gym.Env:
+    """The registered entry point: :class:`PickupPlaceEnv` wrapped with its CSRL hierarchy."""
+    from sb3_csrl.wrappers import HierarchyWrapper
+
+    return HierarchyWrapper(PickupPlaceEnv(**kwargs), pickup_place_hierarchy())

@@ -1,0 +1,16 @@
+"""sb3-csrl: context-sensitive reinforcement learning (CSRL) for Stable-Baselines3.
+
+``from sb3_csrl import CSRL``; importing the package also registers the bundled
+gymnasium environments (``CSRL/PickupPlace-v0``) from the ``csrl_envs`` package.
+"""
+
+from sb3_csrl.csrl import CSRL
+from sb3_csrl.hierarchy import Fragment, Hierarchy, HierarchyError, Task
+from sb3_csrl.policies import TabularPolicy
+from sb3_csrl.wrappers import HierarchyWrapper
+
+__version__ = "0.1.0"
+
+__all__ = ["CSRL", "Fragment", "Hierarchy", "HierarchyError", "HierarchyWrapper", "TabularPolicy", "Task"]
+
+import csrl_envs  # noqa: E402,F401  (registers the environments; after the names above: it imports them)

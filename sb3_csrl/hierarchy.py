@@ -1,0 +1,560 @@
+"""The CSRL task hierarchy: tasks, fragments, components and action-dependent parents.
+
+Paper, "Overview" and "Learning Task Transition Functions":
+
+- A **task** ``<I, G, F, A>`` has an input set ``I`` (where it may start), a goal set ``G``
+  (where it terminates), relevant features ``F`` and applicable primitive actions ``A``.
+- A **fragment** ``<F, A>`` has no goal and no local reward; it exists so that several tasks
+  share the transition experience of its actions (all navigation in one fragment).
+- A node's features are a subset of its parent's; a node can execute its own actions and
+  those of its descendants (its *effective* actions).
+- **Components** (Definitions 3 and 4) group the features by the set of non-root nodes
+  whose ``F`` contains them; they partition the features.
+- The **parent** of component ``C_k`` for action ``a`` (Algorithm 1, line 6) is the
+  intersection of ``F_i`` over the nodes that contain ``C_k`` and where ``a`` applies.
+  Where no such node exists, ``C_k`` is predicted under the shared *default action*
+  ``a_empty`` from the intersection of the features of the nodes that contain it.
+
+Input and goal sets are *conditions* on feature values, so a hierarchy is plain data that
+serializes to JSON and travels inside a saved model (see :func:`condition_mask`).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Union
+
+import numpy as np
+
+#: A condition on feature values. ``{"held": 0, "robot": [3, 4]}`` means held == 0 AND
+#: robot in {3, 4}; ``{"any": [c1, c2]}`` is an OR, ``{"not": c}`` a negation, ``None`` is
+#: always true. A callable ``f(columns) -> bool array`` (``columns`` maps feature names to
+#: integer arrays) is an escape hatch: it is saved with cloudpickle, so loading a model that
+#: uses one needs the same code importable, and the saved file is no longer plain JSON.
+Condition = Union[None, Mapping[str, Any], Callable[[Mapping[str, np.ndarray]], np.ndarray]]
+
+DEFAULT_ACTION = -1
+"""Key of the shared default-action model ``a_empty`` (Algorithm 1, for actions that no
+node containing the component can execute)."""
+
+
+class HierarchyError(ValueError):
+    """A hierarchy that is inconsistent with itself or with an environment."""
+
+
+# --------------------------------------------------------------------------------------
+# Conditions
+# --------------------------------------------------------------------------------------
+
+
+def condition_features(cond: Condition) -> set[str] | None:
+    """Feature names a declarative condition reads (``None`` for a callable: unknown)."""
+    if cond is None:
+        return set()
+    if callable(cond):
+        return None
+    out: set[str] = set()
+    for key, value in cond.items():
+        if key == "any":
+            for sub in value:
+                sub_features = condition_features(sub)
+                if sub_features is None:
+                    return None
+                out |= sub_features
+        elif key == "not":
+            sub_features = condition_features(value)
+            if sub_features is None:
+                return None
+            out |= sub_features
+        else:
+            out.add(key)
+    return out
+
+
+def condition_mask(cond: Condition, columns: Mapping[str, np.ndarray], size: int) -> np.ndarray:
+    """Vectorized truth of ``cond`` over ``size`` states given as feature columns."""
+    if cond is None:
+        return np.ones(size, dtype=bool)
+    if callable(cond):
+        return np.broadcast_to(np.asarray(cond(columns), dtype=bool), (size,)).copy()
+    mask = np.ones(size, dtype=bool)
+    for key, value in cond.items():
+        if key == "any":
+            sub = np.zeros(size, dtype=bool)
+            for c in value:
+                sub |= condition_mask(c, columns, size)
+            mask &= sub
+        elif key == "not":
+            mask &= ~condition_mask(value, columns, size)
+        elif isinstance(value, (list, tuple)):
+            mask &= np.isin(columns[key], np.asarray(value, dtype=np.int64))
+        else:
+            mask &= columns[key] == int(value)
+    return mask
+
+
+def _condition_to_json(cond: Condition) -> Any:
+    if callable(cond):
+        import cloudpickle
+
+        return {"__callable__": base64.b64encode(cloudpickle.dumps(cond)).decode("ascii")}
+    return cond
+
+
+def _condition_from_json(data: Any) -> Condition:
+    if isinstance(data, dict) and "__callable__" in data:
+        import cloudpickle
+
+        return cloudpickle.loads(base64.b64decode(data["__callable__"]))
+    return data
+
+
+def _check_condition(cond: Condition, where: str, features: Mapping[str, int], allowed: Sequence[str]) -> None:
+    """Raise if a declarative condition names an unknown feature, one outside ``allowed``
+    or a value outside the feature's range."""
+    if cond is None or callable(cond):
+        return
+    if not isinstance(cond, Mapping):
+        raise HierarchyError(f"{where}: a condition must be a dict, None or a callable, got {cond!r}")
+    for key, value in cond.items():
+        if key == "any":
+            for sub in value:
+                _check_condition(sub, where, features, allowed)
+            continue
+        if key == "not":
+            _check_condition(value, where, features, allowed)
+            continue
+        if key not in features:
+            raise HierarchyError(f"{where}: unknown feature {key!r} (features: {list(features)})")
+        if key not in allowed:
+            raise HierarchyError(f"{where}: feature {key!r} is not among the relevant features {list(allowed)}")
+        values = value if isinstance(value, (list, tuple)) else [value]
+        for v in values:
+            if not (isinstance(v, (int, np.integer)) and 0 <= int(v) < features[key]):
+                raise HierarchyError(
+                    f"{where}: value {v!r} of feature {key!r} is outside 0..{features[key] - 1}"
+                )
+
+
+# --------------------------------------------------------------------------------------
+# Nodes
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Task:
+    """A unit of execution ``<I, G, F, A>``: a small factored MDP with its own goal."""
+
+    name: str
+    features: Sequence[str]
+    actions: Sequence[str] = ()
+    goal: Condition = None
+    input: Condition = None
+    children: Sequence[str] = ()
+
+    kind = "task"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "name": self.name,
+            "features": list(self.features),
+            "actions": list(self.actions),
+            "goal": _condition_to_json(self.goal),
+            "input": _condition_to_json(self.input),
+            "children": list(self.children),
+        }
+
+
+@dataclass
+class Fragment:
+    """Shared transition knowledge ``<F, A>``: no goal, no local reward, not executable."""
+
+    name: str
+    features: Sequence[str]
+    actions: Sequence[str] = ()
+    children: Sequence[str] = ()
+    goal: Condition = None  # only so that giving one raises a clear HierarchyError
+
+    kind = "fragment"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "name": self.name,
+            "features": list(self.features),
+            "actions": list(self.actions),
+            "children": list(self.children),
+        }
+
+
+Node = Union[Task, Fragment]
+
+
+@dataclass(frozen=True)
+class Component:
+    """A group of features owned by the same set of non-root nodes (Definition 4)."""
+
+    index: int
+    features: tuple[int, ...]  # feature indices, in observation order
+    nodes: tuple[str, ...]  # the non-root nodes whose F contains these features
+
+
+@dataclass
+class Hierarchy:
+    """A CSRL task hierarchy over named discrete features and named primitive actions.
+
+    :param features: ordered mapping feature name -> number of values, in observation order
+    :param actions: action names; the position of a name is the environment's action id
+    :param nodes: every non-root :class:`Task` and :class:`Fragment`, children named by name
+    :param root: names of the root's children (the tasks the root selects among)
+    :param r_max: the largest one-step reward, used for R-MAX optimism (``None``: unknown,
+        then the algorithm must be given ``r_max``)
+    """
+
+    features: Mapping[str, int]
+    actions: Sequence[str]
+    nodes: Sequence[Node]
+    root: Sequence[str]
+    r_max: float | None = None
+    # Derived in __post_init__ (not part of the spec):
+    components: list[Component] = field(init=False, repr=False)
+    _parents: dict[tuple[int, int], tuple[int, ...]] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.features = dict(self.features)
+        self.actions = list(self.actions)
+        self.nodes = list(self.nodes)
+        self.root = list(self.root)
+        self._validate()
+        self._derive()
+
+    # -- basic look-ups ----------------------------------------------------------------
+
+    @property
+    def feature_names(self) -> list[str]:
+        return list(self.features)
+
+    @property
+    def nvec(self) -> np.ndarray:
+        """Cardinality of every feature, in observation order."""
+        return np.array(list(self.features.values()), dtype=np.int64)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.actions)
+
+    def node(self, name: str) -> Node:
+        return self._by_name[name]
+
+    def feature_index(self, name: str) -> int:
+        return self._feature_index[name]
+
+    def action_index(self, name: str | int) -> int:
+        if isinstance(name, (int, np.integer)):
+            return int(name)
+        return self._action_index[name]
+
+    def node_features(self, name: str) -> tuple[int, ...]:
+        """Feature indices of a node (the root: every feature), in observation order."""
+        if name == "root":
+            return tuple(range(len(self.features)))
+        return self._node_features[name]
+
+    def effective_actions(self, name: str) -> tuple[int, ...]:
+        """Action ids a node can execute: its own and its descendants' (the root: all)."""
+        if name == "root":
+            return tuple(range(len(self.actions)))
+        return self._effective_actions[name]
+
+    @property
+    def tasks(self) -> list[Task]:
+        return [n for n in self.nodes if isinstance(n, Task)]
+
+    # -- validation ----------------------------------------------------------------------
+
+    def _validate(self) -> None:
+        if not self.features:
+            raise HierarchyError("the hierarchy has no features")
+        for name, n in self.features.items():
+            if not isinstance(n, (int, np.integer)) or int(n) < 1:
+                raise HierarchyError(f"feature {name!r} must have a positive integer cardinality, got {n!r}")
+        if not self.actions:
+            raise HierarchyError("the hierarchy has no actions")
+        if len(set(self.actions)) != len(self.actions):
+            raise HierarchyError(f"duplicate action names in {self.actions}")
+        if not self.nodes:
+            raise HierarchyError("the hierarchy is empty: give at least one Task")
+        if not self.root:
+            raise HierarchyError("the root has no children: name at least one Task in `root`")
+        self._feature_index = {f: i for i, f in enumerate(self.features)}
+        self._action_index = {a: i for i, a in enumerate(self.actions)}
+        self._by_name: dict[str, Node] = {}
+        for node in self.nodes:
+            if not isinstance(node, (Task, Fragment)):
+                raise HierarchyError(f"nodes must be Task or Fragment, got {node!r}")
+            if node.name == "root":
+                raise HierarchyError("'root' is reserved for the hierarchy's root; rename the node")
+            if node.name in self._by_name:
+                raise HierarchyError(f"two nodes are named {node.name!r}")
+            self._by_name[node.name] = node
+        for node in self.nodes:
+            where = f"{node.kind} {node.name!r}"
+            if isinstance(node, Fragment) and (getattr(node, "goal", None) is not None):
+                raise HierarchyError(f"{where}: a fragment has no goal states")
+            if not node.features:
+                raise HierarchyError(f"{where}: no relevant features")
+            for f in node.features:
+                if f not in self.features:
+                    raise HierarchyError(f"{where}: unknown feature {f!r} (features: {list(self.features)})")
+            for a in node.actions:
+                if a not in self._action_index:
+                    raise HierarchyError(f"{where}: unknown action {a!r} (actions: {self.actions})")
+            for c in node.children:
+                if c not in self._by_name:
+                    raise HierarchyError(f"{where}: unknown child {c!r}")
+                child = self._by_name[c]
+                extra = set(child.features) - set(node.features)
+                if extra:
+                    raise HierarchyError(
+                        f"{child.kind} {c!r} is a child of {node.name!r} but has features {sorted(extra)} "
+                        f"that its parent does not have (a node's features must be a subset of its parent's)"
+                    )
+            if isinstance(node, Task):
+                _check_condition(node.goal, f"{where} goal", self.features, list(node.features))
+                _check_condition(node.input, f"{where} input", self.features, list(self.features))
+                if node.goal is None:
+                    raise HierarchyError(f"{where}: a task needs a goal (terminating) condition; use a Fragment for none")
+        for name in self.root:
+            if name not in self._by_name:
+                raise HierarchyError(f"root: unknown child {name!r}")
+            if not isinstance(self._by_name[name], Task):
+                raise HierarchyError(f"root: child {name!r} is a fragment; the root selects among tasks")
+        self._check_acyclic()
+        reachable = self._reachable(self.root)
+        unreachable = [n.name for n in self.nodes if n.name not in reachable]
+        if unreachable:
+            raise HierarchyError(f"nodes {unreachable} are not reachable from the root")
+        if self.r_max is not None and not np.isfinite(float(self.r_max)):
+            raise HierarchyError(f"r_max must be finite, got {self.r_max!r}")
+
+    def _check_acyclic(self) -> None:
+        state: dict[str, int] = {}  # 1 = on the current path, 2 = done
+
+        def visit(name: str, path: list[str]) -> None:
+            if state.get(name) == 1:
+                cycle = path[path.index(name) :] + [name]
+                raise HierarchyError(f"the hierarchy has a cycle: {' -> '.join(cycle)}")
+            if state.get(name) == 2:
+                return
+            state[name] = 1
+            for c in self._by_name[name].children:
+                visit(c, path + [name])
+            state[name] = 2
+
+        for node in self.nodes:
+            visit(node.name, [])
+
+    def _reachable(self, names: Sequence[str]) -> set[str]:
+        seen: set[str] = set()
+        stack = list(names)
+        while stack:
+            n = stack.pop()
+            if n not in seen:
+                seen.add(n)
+                stack.extend(self._by_name[n].children)
+        return seen
+
+    def check_observation_space(self, space: Any) -> None:
+        """Raise if the hierarchy's features disagree with a gymnasium observation space."""
+        from gymnasium import spaces
+
+        if isinstance(space, spaces.Discrete) and len(self.features) == 1:
+            nvec = np.array([space.n])
+        elif isinstance(space, spaces.MultiDiscrete):
+            nvec = np.asarray(space.nvec).ravel()
+        else:
+            raise HierarchyError(
+                f"observation space {space} is not a factored discrete space; CSRL needs MultiDiscrete "
+                f"(attach a decoder with HierarchyWrapper(env, hierarchy, decoder=...) for Discrete)"
+            )
+        if len(nvec) != len(self.features):
+            raise HierarchyError(
+                f"the hierarchy has {len(self.features)} features {list(self.features)} but the observation "
+                f"space {space} has {len(nvec)}"
+            )
+        for (name, n), m in zip(self.features.items(), nvec):
+            if int(n) != int(m):
+                raise HierarchyError(
+                    f"feature {name!r} has {n} values in the hierarchy but {int(m)} in the observation space {space}"
+                )
+
+    def check_action_space(self, space: Any) -> None:
+        """Raise if the hierarchy's actions disagree with a gymnasium action space."""
+        from gymnasium import spaces
+
+        if not isinstance(space, spaces.Discrete):
+            raise HierarchyError(f"action space {space} is not Discrete; CSRL needs discrete primitive actions")
+        if int(space.n) != len(self.actions):
+            raise HierarchyError(
+                f"the hierarchy names {len(self.actions)} actions {self.actions} but the action space {space} "
+                f"has {int(space.n)}"
+            )
+
+    # -- components and parents (Definitions 3, 4; Algorithm 1 lines 3-9) ---------------
+
+    def _derive(self) -> None:
+        self._node_features = {
+            n.name: tuple(sorted(self._feature_index[f] for f in set(n.features))) for n in self.nodes
+        }
+        effective: dict[str, set[int]] = {}
+
+        def eff(name: str) -> set[int]:
+            if name not in effective:
+                node = self._by_name[name]
+                acts = {self._action_index[a] for a in node.actions}
+                for c in node.children:
+                    acts |= eff(c)
+                effective[name] = acts
+            return effective[name]
+
+        self._effective_actions = {n.name: tuple(sorted(eff(n.name))) for n in self.nodes}
+        for n in self.nodes:
+            if not self._effective_actions[n.name]:
+                raise HierarchyError(f"{n.kind} {n.name!r} has no applicable actions (own or its children's)")
+
+        # Components: features grouped by the set of nodes that contain them.
+        owners: dict[tuple[str, ...], list[int]] = {}
+        for fi in range(len(self.features)):
+            key = tuple(n.name for n in self.nodes if fi in self._node_features[n.name])
+            owners.setdefault(key, []).append(fi)
+        self.components = [
+            Component(k, tuple(fs), nodes) for k, (nodes, fs) in enumerate(sorted(owners.items(), key=lambda x: x[1][0]))
+        ]
+        # Parents: P_{k,a} = intersection of F_i over nodes containing C_k where a applies.
+        self._parents = {}
+        all_features = tuple(range(len(self.features)))
+        for comp in self.components:
+            for a in range(len(self.actions)):
+                nodes = [n for n in comp.nodes if a in self._effective_actions[n]]
+                if nodes:
+                    self._parents[comp.index, a] = _intersect(self._node_features[n] for n in nodes)
+            # default action a_empty: from the nodes that contain the component (the root
+            # for features no node uses).
+            self._parents[comp.index, DEFAULT_ACTION] = (
+                _intersect(self._node_features[n] for n in comp.nodes) if comp.nodes else all_features
+            )
+
+    def factor_action(self, k: int, a: int) -> int:
+        """The model key of component ``k`` under action ``a``: ``a`` itself, or the default
+        action when no node containing the component can execute ``a``."""
+        return a if (k, a) in self._parents else DEFAULT_ACTION
+
+    def parent(self, k: int, a: int) -> tuple[int, ...]:
+        """Feature indices of ``Par(C_k, a)`` (Algorithm 1, line 6)."""
+        return self._parents[k, self.factor_action(k, a)]
+
+    def reward_parent(self, a: int) -> tuple[int, ...]:
+        """Features the reward and termination of action ``a`` are learned from.
+
+        Every node where ``a`` applies is a safe abstraction, so the reward of ``a`` is a
+        function of each such ``F_i`` and hence of their intersection (the same rule as
+        Algorithm 1, line 6). An action no node executes is learned from all features.
+        """
+        nodes = [n.name for n in self.nodes if a in self._effective_actions[n.name]]
+        if not nodes:
+            return tuple(range(len(self.features)))
+        return _intersect(self._node_features[n] for n in nodes)
+
+    def node_components(self, name: str) -> list[Component]:
+        """Components inside a node's features (Theorem 1: F_i is a union of components)."""
+        fs = set(self.node_features(name))
+        return [c for c in self.components if set(c.features) <= fs]
+
+    def factor_keys(self) -> list[tuple[int, int]]:
+        """Every (component, action-or-default) pair that has a learned model."""
+        return sorted(self._parents)
+
+    def domain_size(self, feature_indices: Sequence[int]) -> int:
+        nvec = self.nvec
+        return int(np.prod([nvec[i] for i in feature_indices], dtype=np.float64)) if feature_indices else 1
+
+    def n_parent_action_pairs(self) -> int:
+        """Sum over (component, action) models of |D(Par(C_k, a))|: the term the paper's
+        sample-complexity bound grows with (the default model counted once)."""
+        used = set()
+        for k in range(len(self.components)):
+            for a in range(len(self.actions)):
+                used.add((k, self.factor_action(k, a)))
+        return sum(self.domain_size(self._parents[key]) for key in used)
+
+    def describe(self) -> str:
+        """Readable summary of the derived components and parents, to check what was derived."""
+        names = self.feature_names
+
+        def fs(ix: Sequence[int]) -> str:
+            return "{" + ", ".join(names[i] for i in ix) + "}"
+
+        lines = ["Components:"]
+        for c in self.components:
+            owner = ", ".join(c.nodes) if c.nodes else "root only"
+            lines.append(f"  C{c.index} ({', '.join(names[i] for i in c.features)})  owned by: {owner}")
+        lines.append("Parents Par(C_k, a):")
+        for c in self.components:
+            for a, aname in enumerate(self.actions):
+                key = self.factor_action(c.index, a)
+                tag = "" if key == a else "   [default action a_empty]"
+                lines.append(f"  C{c.index} | {aname:<12} <- {fs(self._parents[c.index, key])}{tag}")
+        lines.append("Rewards and termination, per action:")
+        for a, aname in enumerate(self.actions):
+            lines.append(f"  {aname:<12} <- {fs(self.reward_parent(a))}")
+        lines.append(f"Parent-action pairs (sum of |D(Par(C_k, a))|): {self.n_parent_action_pairs()}")
+        return "\n".join(lines)
+
+    # -- serialization -------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able description (callable conditions are cloudpickled)."""
+        return {
+            "features": dict(self.features),
+            "actions": list(self.actions),
+            "nodes": [n.to_dict() for n in self.nodes],
+            "root": list(self.root),
+            "r_max": None if self.r_max is None else float(self.r_max),
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict())
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Hierarchy:
+        nodes: list[Node] = []
+        for d in data["nodes"]:
+            if d["kind"] == "task":
+                nodes.append(
+                    Task(
+                        d["name"],
+                        d["features"],
+                        d["actions"],
+                        goal=_condition_from_json(d["goal"]),
+                        input=_condition_from_json(d["input"]),
+                        children=d["children"],
+                    )
+                )
+            elif d["kind"] == "fragment":
+                nodes.append(Fragment(d["name"], d["features"], d["actions"], children=d["children"]))
+            else:
+                raise HierarchyError(f"unknown node kind {d['kind']!r}")
+        return cls(data["features"], data["actions"], nodes, data["root"], data.get("r_max"))
+
+    @classmethod
+    def from_json(cls, text: str) -> Hierarchy:
+        return cls.from_dict(json.loads(text))
+
+
+def _intersect(feature_sets: Any) -> tuple[int, ...]:
+    sets = [set(s) for s in feature_sets]
+    return tuple(sorted(set.intersection(*sets))) if sets else ()

@@ -1,0 +1,524 @@
+"""The factored model CSRL learns (Algorithm 1, lines 11-28) and the node models built from it (Theorem 1).
+
+- :class:`TransitionCounts` holds, for one component ``C_k`` and one action (or the
+  default action), a count ``n(P_{k,a}, a)`` per parent value and the empirical
+  distribution of the component's next value. Only parent values that were seen take
+  memory.
+- :class:`RewardCounts` holds, per action, the summed reward and termination per value of
+  the action's reward features (see :meth:`Hierarchy.reward_parent`).
+- :class:`FactoredModel` owns all of them and updates them from one transition.
+- :class:`NodeModel` is the model of one node over its own features ``F_i``: the product
+  of its components' factors (Theorem 1), unknown pairs sent to the fictitious state, goal
+  states terminal. It re-assembles only the rows that a changed count touches and re-plans
+  with :func:`sb3_csrl.planning.propagate`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from sb3_csrl import planning
+from sb3_csrl.hierarchy import DEFAULT_ACTION, Hierarchy, condition_mask
+
+MAX_NODE_STATES = 20_000_000
+"""Largest node state space planned over densely (the household root is 1.6 million)."""
+
+
+def mixed_radix(nvec: np.ndarray, features: Sequence[int]) -> np.ndarray:
+    """Strides that turn the values of ``features`` into one index (last feature fastest)."""
+    strides = np.ones(len(features), dtype=np.int64)
+    for i in range(len(features) - 2, -1, -1):
+        strides[i] = strides[i + 1] * nvec[features[i + 1]]
+    return strides
+
+
+DENSE_INDEX_LIMIT = 1 << 22
+"""Parent domains up to this size get a dense parent -> row index (4 bytes a value);
+larger ones (a component only the root owns, say) a sorted index of the seen values."""
+
+
+class _Rows:
+    """Rows allocated on first sight of a parent value, with a vectorized value -> row look-up.
+
+    Row 0 is a sentinel for "never seen" (unknown, no counts); the counts grow only with
+    the parent values seen. Subclasses keep, per row, the known model the planner reads,
+    refreshed in ``add`` only when it changes.
+    """
+
+    _arrays: tuple[str, ...] = ()
+
+    def __init__(self, m: int, domain: int) -> None:
+        self.m = m
+        self.domain = domain
+        self.row_of: dict[int, int] = {}
+        self.dense = np.zeros(domain, dtype=np.int32) if domain <= DENSE_INDEX_LIMIT else None
+        self.sorted_keys = np.empty(0, dtype=np.int64)
+        self.sorted_rows = np.empty(0, dtype=np.int64)
+        self.total = np.zeros(16, dtype=np.int64)
+        self.known = np.zeros(16, dtype=bool)
+        self.n_known = 0
+
+    def __len__(self) -> int:
+        return len(self.row_of)
+
+    def _row(self, key: int) -> int:
+        row = self.row_of.get(key)
+        if row is not None:
+            return row
+        row = len(self.row_of) + 1
+        self.row_of[key] = row
+        if self.dense is not None:
+            self.dense[key] = row
+        else:
+            pos = np.searchsorted(self.sorted_keys, key)
+            self.sorted_keys = np.insert(self.sorted_keys, pos, key)
+            self.sorted_rows = np.insert(self.sorted_rows, pos, row)
+        if row >= self.total.shape[0]:
+            for name in ("total", "known", *self._arrays):
+                array = getattr(self, name)
+                grown = np.zeros((2 * array.shape[0],) + array.shape[1:], dtype=array.dtype)
+                grown[: array.shape[0]] = array
+                setattr(self, name, grown)
+        return row
+
+    def lookup(self, keys: np.ndarray) -> np.ndarray:
+        """Row of every parent value, 0 (the sentinel) where it was never seen."""
+        if self.dense is not None:
+            return self.dense[keys]
+        if len(self.sorted_keys) == 0:
+            return np.zeros(keys.shape, dtype=np.int64)
+        pos = np.minimum(np.searchsorted(self.sorted_keys, keys), len(self.sorted_keys) - 1)
+        return np.where(self.sorted_keys[pos] == keys, self.sorted_rows[pos], 0)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        n = len(self.row_of) + 1
+        out = {"parents": np.fromiter(self.row_of, dtype=np.int64, count=n - 1)}
+        for name in ("total", *self._counts):
+            out[name] = getattr(self, name)[1:n].copy()
+        return out
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.__init__(self.m, self.domain)
+        for key in np.asarray(state["parents"], dtype=np.int64).tolist():
+            self._row(key)
+        n = len(self.row_of) + 1
+        for name in ("total", *self._counts):
+            saved = np.asarray(state[name])
+            array = getattr(self, name)
+            if array.ndim == 2 and saved.ndim == 2 and saved.shape[1] > array.shape[1]:
+                array = np.zeros((array.shape[0], saved.shape[1]), dtype=array.dtype)
+                setattr(self, name, array)
+            if saved.ndim == 2:
+                array[1:n, : saved.shape[1]] = saved
+            else:
+                array[1:n] = saved
+        self._refresh_all()
+
+
+class TransitionCounts(_Rows):
+    """``n(P_{k,a}, a)`` and the next-value counts of one component for one action.
+
+    The planner reads ``values[row]`` (next values seen) with ``probs[row]`` (their
+    empirical probabilities, zero until the row is known, Algorithm 1 lines 12-15).
+    """
+
+    _arrays = ("values", "counts", "probs")
+    _counts = ("values", "counts")
+
+    def __init__(self, m: int, domain: int) -> None:
+        super().__init__(m, domain)
+        self.values = np.zeros((16, 1), dtype=np.int64)
+        self.counts = np.zeros((16, 1), dtype=np.int64)
+        self.probs = np.zeros((16, 1), dtype=np.float64)
+
+    def add(self, parent: int, value: int) -> bool:
+        """Count one transition; True if the known model of this row changed (Alg. 1, l. 26-27)."""
+        row = self._row(parent)
+        n = int(self.total[row])
+        counts = self.counts[row]
+        values = self.values[row]
+        slot = -1
+        used = 0
+        for j in range(counts.shape[0]):
+            if counts[j] == 0:
+                break
+            used += 1
+            if values[j] == value:
+                slot = j
+        # A known row changes its distribution unless it only ever saw this value.
+        changed = n + 1 >= self.m and not (n >= self.m and slot == 0 and used == 1)
+        if slot < 0:
+            if used == counts.shape[0]:
+                for name in ("values", "counts", "probs"):
+                    setattr(self, name, np.pad(getattr(self, name), ((0, 0), (0, 1))))
+            slot = used
+            used += 1
+            self.values[row, slot] = value
+        self.counts[row, slot] += 1
+        self.total[row] = n + 1
+        if changed:
+            if not self.known[row]:
+                self.known[row] = True
+                self.n_known += 1
+            self.probs[row, :used] = self.counts[row, :used] / (n + 1)
+        return changed
+
+    def _refresh_all(self) -> None:
+        self.known[:] = self.total >= self.m
+        self.known[0] = False
+        self.n_known = int(self.known.sum())
+        self.probs = np.where(self.known[:, None], self.counts / np.maximum(self.total, 1)[:, None], 0.0)
+
+
+class RewardCounts(_Rows):
+    """Summed reward and termination of one action, per value of its reward features."""
+
+    _arrays = ("reward_sum", "done_sum", "mean_reward", "done_prob")
+    _counts = ("reward_sum", "done_sum")
+
+    def __init__(self, m: int, domain: int) -> None:
+        super().__init__(m, domain)
+        self.reward_sum = np.zeros(16, dtype=np.float64)
+        self.done_sum = np.zeros(16, dtype=np.int64)
+        self.mean_reward = np.zeros(16, dtype=np.float64)
+        self.done_prob = np.zeros(16, dtype=np.float64)
+
+    def add(self, parent: int, reward: float, terminated: bool) -> bool:
+        """Count one outcome; True if the known mean reward or termination changed."""
+        row = self._row(parent)
+        n = int(self.total[row])
+        same = n > 0 and reward * n == self.reward_sum[row] and int(terminated) * n == self.done_sum[row]
+        self.total[row] = n + 1
+        self.reward_sum[row] += reward
+        self.done_sum[row] += int(terminated)
+        changed = n + 1 >= self.m and not (n >= self.m and same)
+        if changed:
+            if not self.known[row]:
+                self.known[row] = True
+                self.n_known += 1
+            self.mean_reward[row] = self.reward_sum[row] / (n + 1)
+            self.done_prob[row] = self.done_sum[row] / (n + 1)
+        return changed
+
+    def _refresh_all(self) -> None:
+        self.known[:] = self.total >= self.m
+        self.known[0] = False
+        self.n_known = int(self.known.sum())
+        denom = np.maximum(self.total, 1)
+        self.mean_reward = np.where(self.known, self.reward_sum / denom, 0.0)
+        self.done_prob = np.where(self.known, self.done_sum / denom, 0.0)
+
+
+class FactoredModel:
+    """All transition and reward counts of a hierarchy, updated from real transitions.
+
+    A change to a row (it became known, or its known distribution moved) is forwarded to
+    every :class:`NodeModel` that uses that row, which re-assembles just those states.
+    """
+
+    def __init__(self, hierarchy: Hierarchy, m: int) -> None:
+        self.hierarchy = hierarchy
+        self.m = m
+        nvec = hierarchy.nvec
+        self.transitions: dict[tuple[int, int], TransitionCounts] = {
+            key: TransitionCounts(m, hierarchy.domain_size(hierarchy.parent(key[0], key[1])))
+            for key in hierarchy.factor_keys()
+        }
+        self.rewards = [RewardCounts(m, hierarchy.domain_size(hierarchy.reward_parent(a))) for a in range(hierarchy.n_actions)]
+        # Per action, per component: (factor key, parent features, parent strides, component
+        # features, component strides) as plain Python tuples for a cheap per-step update.
+        self._plan: list[list[tuple]] = []
+        for a in range(hierarchy.n_actions):
+            row = []
+            for comp in hierarchy.components:
+                key = (comp.index, hierarchy.factor_action(comp.index, a))
+                parent = hierarchy.parent(comp.index, a)
+                row.append(
+                    (
+                        key,
+                        tuple(zip(parent, mixed_radix(nvec, parent).tolist())),
+                        tuple(zip(comp.features, mixed_radix(nvec, comp.features).tolist())),
+                    )
+                )
+            self._plan.append(row)
+        self._reward_plan = []
+        for a in range(hierarchy.n_actions):
+            feats = hierarchy.reward_parent(a)
+            self._reward_plan.append(tuple(zip(feats, mixed_radix(nvec, feats).tolist())))
+        self.subscribers: list[NodeModel] = []
+
+    def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool) -> None:
+        """Count one real transition (Algorithm 1, lines 25-28)."""
+        for key, parent_plan, comp_plan in self._plan[action]:
+            parent = 0
+            for f, stride in parent_plan:
+                parent += state[f] * stride
+            value = 0
+            for f, stride in comp_plan:
+                value += next_state[f] * stride
+            if self.transitions[key].add(parent, value):
+                for node in self.subscribers:
+                    node.factor_changed(key, action, parent)
+        parent = 0
+        for f, stride in self._reward_plan[action]:
+            parent += state[f] * stride
+        if self.rewards[action].add(parent, float(reward), bool(terminated)):
+            for node in self.subscribers:
+                node.reward_changed(action, parent)
+
+    def known_fraction(self) -> float:
+        """Fraction of parent-action pairs (the sample-complexity term) that are known."""
+        known = sum(t.n_known for t in self.transitions.values())
+        return known / max(1, self.hierarchy.n_parent_action_pairs())
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        for (k, a), table in self.transitions.items():
+            for name, arr in table.state_dict().items():
+                out[f"transition.{k}.{a}.{name}"] = arr
+        for a, table in enumerate(self.rewards):
+            for name, arr in table.state_dict().items():
+                out[f"reward.{a}.{name}"] = arr
+        return out
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        for (k, a), table in self.transitions.items():
+            prefix = f"transition.{k}.{a}."
+            table.load_state_dict({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
+        for a, table in enumerate(self.rewards):
+            prefix = f"reward.{a}."
+            table.load_state_dict({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
+
+
+class NodeModel:
+    """The learned model of one node over its features, and its value function.
+
+    Theorem 1: ``P(F_i' | F_i, a)`` is the product over the components inside ``F_i`` of
+    ``P(C_k' | Par(C_k, a), a)``. Any factor below the threshold sends ``(s, a)`` to the
+    fictitious absorbing state worth ``v_max``. Goal states are terminal (worth 0), and so
+    is a learned environment termination. ``name="root"`` gives the global model.
+    """
+
+    def __init__(self, model: FactoredModel, name: str, gamma: float, v_max: float, tol: float = 1e-10) -> None:
+        h = model.hierarchy
+        self.model = model
+        self.name = name
+        self.gamma = gamma
+        self.v_max = v_max
+        self.tol = tol
+        self.features = h.node_features(name)
+        self.actions = np.array(h.effective_actions(name), dtype=np.int64)
+        self.action_slot = {int(a): j for j, a in enumerate(self.actions)}
+        nvec = h.nvec
+        self.n_states = h.domain_size(self.features)
+        if self.n_states > MAX_NODE_STATES:
+            raise ValueError(
+                f"node {name!r} has {self.n_states:,} states over features "
+                f"{[h.feature_names[f] for f in self.features]}; planning densely over more than "
+                f"{MAX_NODE_STATES:,} is refused: split it into smaller tasks"
+            )
+        self.strides = mixed_radix(nvec, self.features)
+        self._stride_of = dict(zip(self.features, self.strides.tolist()))
+        digits = self._digits(np.arange(self.n_states, dtype=np.int64))  # feature -> values column
+        self.components = h.node_components(name)
+        # For each local action and component: factor key, parent value of every state.
+        self.parent_index: list[list[tuple[tuple[int, int], np.ndarray]]] = []
+        for a in self.actions:
+            per_comp = []
+            for comp in self.components:
+                key = (comp.index, h.factor_action(comp.index, int(a)))
+                per_comp.append((key, self._index(digits, h.parent(comp.index, int(a)))))
+            self.parent_index.append(per_comp)
+        self.reward_index = [self._index(digits, h.reward_parent(int(a))) for a in self.actions]
+        # Contribution of each component value to the node state index.
+        self.component_offset = []
+        for comp in self.components:
+            comp_strides = mixed_radix(nvec, comp.features)
+            values = np.arange(h.domain_size(comp.features), dtype=np.int64)
+            offset = np.zeros_like(values)
+            for f, st in zip(comp.features, comp_strides):
+                offset += ((values // st) % nvec[f]) * self._stride_of[f]
+            self.component_offset.append(offset)
+        if name == "root":
+            self.terminal = np.zeros(self.n_states, dtype=bool)
+        else:
+            node = h.node(name)
+            goal = getattr(node, "goal", None)
+            self.terminal = condition_mask(goal, {h.feature_names[f]: digits[f] for f in self.features}, self.n_states) if goal is not None else np.zeros(self.n_states, dtype=bool)
+        del digits
+        S, A = self.n_states, len(self.actions)
+        self.nxt = np.zeros((S, A, 1), dtype=np.int64)
+        self.prob = np.zeros((S, A, 1), dtype=np.float64)
+        self.reward = np.zeros((S, A), dtype=np.float64)
+        self.cont = np.zeros((S, A), dtype=np.float64)
+        self.known = np.zeros((S, A), dtype=bool)
+        self.values = np.where(self.terminal, 0.0, v_max)
+        self._pending: list[tuple[int, np.ndarray]] = []
+        self._reset_links()
+        self.replans = 0
+        self.backups = 0
+        self.planning_time = 0.0
+        # keys of the factors this node reads, for cheap filtering of change notifications
+        self._keys = {key for per in self.parent_index for key, _ in per}
+        model.subscribers.append(self)
+
+    # -- indexing ------------------------------------------------------------------------
+
+    def _digits(self, index: np.ndarray) -> dict[int, np.ndarray]:
+        nvec = self.model.hierarchy.nvec
+        return {f: (index // st) % nvec[f] for f, st in zip(self.features, self.strides)}
+
+    def _index(self, digits: dict[int, np.ndarray], features: Sequence[int]) -> np.ndarray:
+        strides = mixed_radix(self.model.hierarchy.nvec, features)
+        out = np.zeros(self.n_states, dtype=np.int64)
+        for f, st in zip(features, strides):
+            out += digits[f] * st
+        return out
+
+    def state_index(self, state: Sequence[int]) -> int:
+        """Index of a full feature vector in this node's state space."""
+        idx = 0
+        for f, st in self._stride_of.items():
+            idx += int(state[f]) * st
+        return idx
+
+    def state_indices(self, states: np.ndarray) -> np.ndarray:
+        """Vectorized :meth:`state_index` for feature vectors [N, n_features]."""
+        return states[:, list(self.features)].astype(np.int64) @ self.strides
+
+    # -- change notifications --------------------------------------------------------------
+
+    def factor_changed(self, key: tuple[int, int], action: int, parent: int) -> None:
+        j = self.action_slot.get(action)
+        if j is None or key not in self._keys:
+            return
+        for k_key, index in self.parent_index[j]:
+            if k_key == key:
+                self._pending.append((j, np.flatnonzero(index == parent)))
+                return
+
+    def reward_changed(self, action: int, parent: int) -> None:
+        j = self.action_slot.get(action)
+        if j is not None:
+            self._pending.append((j, np.flatnonzero(self.reward_index[j] == parent)))
+
+    @property
+    def dirty(self) -> bool:
+        return bool(self._pending)
+
+    # -- assembly (Theorem 1) and planning -----------------------------------------------------
+
+    def _assemble(self, j: int, states: np.ndarray) -> None:
+        """Recompute the rows (states, action j) from the counts: Theorem 1's product."""
+        a = int(self.actions[j])
+        rewards = self.model.rewards[a]
+        rows = rewards.lookup(self.reward_index[j][states])
+        known = rewards.known[rows]
+        reward = rewards.mean_reward[rows]
+        done = rewards.done_prob[rows]
+        nxt = np.zeros((len(states), 1), dtype=np.int64)
+        prob = np.ones((len(states), 1), dtype=np.float64)
+        for (key, index), offset in zip(self.parent_index[j], self.component_offset):
+            table = self.model.transitions[key]
+            rows = table.lookup(index[states])
+            known &= table.known[rows]
+            values, probs = offset[table.values[rows]], table.probs[rows]
+            if values.shape[1] == 1:
+                nxt = nxt + values
+                prob = prob * probs
+            else:  # outer product of the supports
+                n = len(states)
+                nxt = (nxt[:, :, None] + values[:, None, :]).reshape(n, -1)
+                prob = (prob[:, :, None] * probs[:, None, :]).reshape(n, -1)
+        if nxt.shape[1] > 1:  # keep the branching small: non-zero entries first, then cut
+            width = max(1, int((prob > 0).sum(axis=1).max()))
+            if width < nxt.shape[1]:
+                order = np.argsort(prob <= 0, axis=1, kind="stable")[:, :width]
+                nxt = np.take_along_axis(nxt, order, axis=1)
+                prob = np.take_along_axis(prob, order, axis=1)
+        width = nxt.shape[1]
+        if width > self.nxt.shape[2]:
+            self._widen(width)
+        self.nxt[states, j, :width] = nxt
+        self.prob[states, j, :width] = prob
+        if width < self.nxt.shape[2]:
+            self.nxt[states, j, width:] = 0
+            self.prob[states, j, width:] = 0.0
+        self.reward[states, j] = reward
+        self.cont[states, j] = self.gamma * (1.0 - done)
+        self.known[states, j] = known
+        planning.relink(states, j, self.nxt, self.prob, self.known, self.head, self.edge_next, self.edge_prev, self.edge_target)
+
+    def _widen(self, width: int) -> None:
+        """Grow the branching B of the stored model (a stochastic factor was seen)."""
+        pad = width - self.nxt.shape[2]
+        self.nxt = np.pad(self.nxt, ((0, 0), (0, 0), (0, pad)))
+        self.prob = np.pad(self.prob, ((0, 0), (0, 0), (0, pad)))
+        self._reset_links()
+        for j in range(len(self.actions)):
+            planning.relink(np.arange(self.n_states), j, self.nxt, self.prob, self.known, self.head, self.edge_next, self.edge_prev, self.edge_target)
+
+    def _reset_links(self) -> None:
+        """Empty predecessor lists (one linked list of incoming edges per state)."""
+        edges = self.nxt.size
+        self.head = np.full(self.n_states, -1, dtype=np.int64)
+        self.edge_next = np.full(edges, -1, dtype=np.int64)
+        self.edge_prev = np.full(edges, -1, dtype=np.int64)
+        self.edge_target = np.full(edges, -1, dtype=np.int64)
+
+    def plan(self) -> None:
+        """Bring the values up to date with the counts, re-planning only what changed."""
+        if not self._pending:
+            return
+        start = time.perf_counter()
+        pending, self._pending = self._pending, []
+        seeds = []
+        for j, states in pending:
+            if len(states):
+                self._assemble(j, states)
+                seeds.append(states)
+        if seeds:
+            self._solve(np.concatenate(seeds))
+        self.replans += 1
+        self.planning_time += time.perf_counter() - start
+
+    def rebuild(self) -> None:
+        """Assemble every row from the counts and solve from scratch (after loading)."""
+        everything = np.arange(self.n_states, dtype=np.int64)
+        for j in range(len(self.actions)):
+            self._assemble(j, everything)
+        self._pending = []
+        self._solve(everything)
+
+    def _solve(self, seeds: np.ndarray) -> None:
+        self.backups += planning.propagate(
+            self.nxt, self.prob, self.reward, self.cont, self.known, self.terminal, self.values,
+            self.v_max, seeds, self.head, self.edge_next, self.tol, np.int64(1) << 60,
+        )
+
+    def act(self, state: Sequence[int]) -> int:
+        """Greedy primitive action of this node at a full feature vector (plans first if needed)."""
+        if self._pending:
+            self.plan()
+        s = self.state_index(state)
+        j = planning.greedy_action(self.nxt, self.prob, self.reward, self.cont, self.known, self.values, self.v_max, s)
+        return int(self.actions[j])
+
+    def q_values(self, s: np.ndarray) -> np.ndarray:
+        """Q values [N, A] at node state indices (vectorized)."""
+        if self._pending:
+            self.plan()
+        future = (self.prob[s] * self.values[self.nxt[s]]).sum(axis=-1)
+        return np.where(self.known[s], self.reward[s] + self.cont[s] * future, self.v_max)
+
+    def greedy_actions(self, states: np.ndarray) -> np.ndarray:
+        """Greedy primitive actions for feature vectors [N, n_features] (first best on ties)."""
+        q = self.q_values(self.state_indices(states))
+        best = q.max(axis=1, keepdims=True)
+        return self.actions[np.argmax(q >= best - planning.TIE, axis=1)]
+
+    def is_terminal(self, state: Sequence[int]) -> bool:
+        return bool(self.terminal[self.state_index(state)])

@@ -1,0 +1,73 @@
+"""The hierarchy metadata wrapper: how an environment carries its CSRL hierarchy."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from sb3_csrl.hierarchy import Hierarchy, HierarchyError
+
+METADATA_KEY = "csrl_hierarchy"
+"""Key of the hierarchy in ``env.metadata`` (wrappers and VecEnvs pass metadata through)."""
+
+
+class HierarchyWrapper(gym.ObservationWrapper):
+    """Attach a CSRL :class:`Hierarchy` to any gymnasium environment.
+
+    The hierarchy is stored in ``env.metadata["csrl_hierarchy"]``. A ``MultiDiscrete``
+    observation is used as the feature vector directly. A ``Discrete`` observation needs a
+    ``decoder`` mapping the integer observation to the feature vector; the wrapped env then
+    observes a ``MultiDiscrete`` feature vector, so every algorithm (CSRL, DQN, PPO) sees
+    the same observations.
+
+    :param env: the environment to wrap
+    :param hierarchy: its task hierarchy; features in observation order
+    :param decoder: for a ``Discrete`` observation: ``obs -> sequence of feature values``
+    """
+
+    def __init__(self, env: gym.Env, hierarchy: Hierarchy, decoder: Callable[[int], Any] | None = None):
+        super().__init__(env)
+        if not isinstance(hierarchy, Hierarchy):
+            raise TypeError(f"hierarchy must be a sb3_csrl.Hierarchy, got {type(hierarchy).__name__}")
+        self.hierarchy = hierarchy
+        self.decoder = decoder
+        space = env.observation_space
+        if decoder is not None:
+            if not isinstance(space, spaces.Discrete):
+                raise HierarchyError(f"a decoder is only for Discrete observations; this env observes {space}")
+            self.observation_space = spaces.MultiDiscrete(hierarchy.nvec)
+            sample = np.asarray(decoder(int(space.start)), dtype=np.int64)
+            if sample.shape != (len(hierarchy.features),):
+                raise HierarchyError(
+                    f"the decoder returned {sample.shape[0] if sample.ndim else 'a scalar'} values for "
+                    f"observation {int(space.start)}; the hierarchy has {len(hierarchy.features)} features"
+                )
+        elif isinstance(space, spaces.Discrete) and len(hierarchy.features) != 1:
+            raise HierarchyError(
+                f"observation space {space} is a single integer but the hierarchy has features "
+                f"{hierarchy.feature_names}: pass decoder=... to turn an observation into feature values"
+            )
+        hierarchy.check_observation_space(self.observation_space)
+        hierarchy.check_action_space(env.action_space)
+        self.metadata = {**env.metadata, METADATA_KEY: hierarchy}
+
+    def observation(self, observation: Any) -> Any:
+        if self.decoder is None:
+            return observation
+        return np.asarray(self.decoder(int(observation)), dtype=np.int64)
+
+
+def find_hierarchy(env: Any) -> Hierarchy | None:
+    """The hierarchy an env (gymnasium env or SB3 VecEnv) carries, or ``None``."""
+    metadata = getattr(env, "metadata", None) or {}
+    hierarchy = metadata.get(METADATA_KEY)
+    if hierarchy is None and hasattr(env, "get_attr"):  # a VecEnv whose metadata was not forwarded
+        try:
+            hierarchy = (env.get_attr("metadata", [0])[0] or {}).get(METADATA_KEY)
+        except (AttributeError, IndexError):
+            hierarchy = None
+    return hierarchy
