@@ -261,7 +261,7 @@ class FactoredModel:
                 value += next_state[f] * stride
             if self.transitions[key].add(parent, value):
                 for node in self.subscribers:
-                    node.factor_changed(key, action, parent)
+                    node.factor_changed(key, parent)
         parent = 0
         for f, stride in self._reward_plan[action]:
             parent += state[f] * stride
@@ -361,8 +361,11 @@ class NodeModel:
         self.replans = 0
         self.backups = 0
         self.planning_time = 0.0
-        # keys of the factors this node reads, for cheap filtering of change notifications
-        self._keys = {key for per in self.parent_index for key, _ in per}
+        # factor key -> the (local action, parent value of every state) pairs that read it
+        self._uses: dict[tuple[int, int], list[tuple[int, np.ndarray]]] = {}
+        for j, per_comp in enumerate(self.parent_index):
+            for key, index in per_comp:
+                self._uses.setdefault(key, []).append((j, index))
         model.subscribers.append(self)
 
     # -- indexing ------------------------------------------------------------------------
@@ -391,14 +394,11 @@ class NodeModel:
 
     # -- change notifications --------------------------------------------------------------
 
-    def factor_changed(self, key: tuple[int, int], action: int, parent: int) -> None:
-        j = self.action_slot.get(action)
-        if j is None or key not in self._keys:
-            return
-        for k_key, index in self.parent_index[j]:
-            if k_key == key:
-                self._pending.append((j, np.flatnonzero(index == parent)))
-                return
+    def factor_changed(self, key: tuple[int, int], parent: int) -> None:
+        """A count row changed: mark the node rows that read it (the default-action model
+        is shared, so it can mark several actions)."""
+        for j, index in self._uses.get(key, ()):
+            self._pending.append((j, np.flatnonzero(index == parent)))
 
     def reward_changed(self, action: int, parent: int) -> None:
         j = self.action_slot.get(action)

@@ -238,3 +238,21 @@ def test_failed_save_keeps_the_existing_file(tmp_path, trained, monkeypatch):
         trained.save(path)
     assert path.read_bytes() == before
     assert os.listdir(tmp_path) == ["m.zip"]
+
+
+def test_global_model_variant_reaches_the_optimal_policy():
+    """planning="global": one model over all components (the paper's improved Factored R-MAX)."""
+    exact = pickup_place_exact_model()
+    model = CSRL(ENV_ID, planning="global", seed=0).learn(25_000)
+    assert list(model.core.nodes) == ["root"]
+    assert is_optimal(model, exact, exact.optimal_values())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("planning", ["hierarchical", "global"])
+def test_optimal_within_20000_steps_for_several_seeds(planning):
+    exact = pickup_place_exact_model()
+    optimal = exact.optimal_values()
+    for seed in range(3):
+        model = CSRL(ENV_ID, planning=planning, seed=seed).learn(20_000 if planning == "hierarchical" else 25_000)
+        assert is_optimal(model, exact, optimal), seed
