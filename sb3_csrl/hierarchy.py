@@ -97,11 +97,24 @@ def condition_mask(cond: Condition, columns: Mapping[str, np.ndarray], size: int
 
 
 def _condition_to_json(cond: Condition) -> Any:
+    """Plain JSON for a condition (numpy integers become ints; a callable is cloudpickled)."""
+    if cond is None:
+        return None
     if callable(cond):
         import cloudpickle
 
         return {"__callable__": base64.b64encode(cloudpickle.dumps(cond)).decode("ascii")}
-    return cond
+    out: dict[str, Any] = {}
+    for key, value in cond.items():
+        if key == "any":
+            out[key] = [_condition_to_json(c) for c in value]
+        elif key == "not":
+            out[key] = _condition_to_json(value)
+        elif isinstance(value, (list, tuple, np.ndarray)):
+            out[key] = [int(v) for v in value]
+        else:
+            out[key] = int(value)
+    return out
 
 
 def _condition_from_json(data: Any) -> Condition:
@@ -519,8 +532,8 @@ class Hierarchy:
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able description (callable conditions are cloudpickled)."""
         return {
-            "features": dict(self.features),
-            "actions": list(self.actions),
+            "features": {name: int(n) for name, n in self.features.items()},
+            "actions": [str(a) for a in self.actions],
             "nodes": [n.to_dict() for n in self.nodes],
             "root": list(self.root),
             "r_max": None if self.r_max is None else float(self.r_max),
