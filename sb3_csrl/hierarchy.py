@@ -171,15 +171,7 @@ class Task:
     kind = "task"
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "kind": self.kind,
-            "name": self.name,
-            "features": list(self.features),
-            "actions": list(self.actions),
-            "goal": _condition_to_json(self.goal),
-            "input": _condition_to_json(self.input),
-            "children": list(self.children),
-        }
+        return {**_node_dict(self), "goal": _condition_to_json(self.goal), "input": _condition_to_json(self.input)}
 
 
 @dataclass
@@ -195,13 +187,18 @@ class Fragment:
     kind = "fragment"
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "kind": self.kind,
-            "name": self.name,
-            "features": list(self.features),
-            "actions": list(self.actions),
-            "children": list(self.children),
-        }
+        return _node_dict(self)
+
+
+def _node_dict(node: Task | Fragment) -> dict[str, Any]:
+    """The JSON fields every node has."""
+    return {
+        "kind": node.kind,
+        "name": node.name,
+        "features": list(node.features),
+        "actions": list(node.actions),
+        "children": list(node.children),
+    }
 
 
 Node = Union[Task, Fragment]
