@@ -223,6 +223,9 @@ class Hierarchy:
     :param root: names of the root's children (the tasks the root selects among)
     :param r_max: the largest one-step reward, used for R-MAX optimism (``None``: unknown,
         then the algorithm must be given ``r_max``)
+    :param goal: the root's goal, a condition on all features (the episode's end, e.g. every
+        object delivered). ``None``: the end of an episode is learned from the environment
+        like a reward
     """
 
     features: Mapping[str, int]
@@ -230,6 +233,7 @@ class Hierarchy:
     nodes: Sequence[Node]
     root: Sequence[str]
     r_max: float | None = None
+    goal: Condition = None
     # Derived in __post_init__ (not part of the spec):
     components: list[Component] = field(init=False, repr=False)
     _parents: dict[tuple[int, int], tuple[int, ...]] = field(init=False, repr=False)
@@ -348,6 +352,7 @@ class Hierarchy:
         unreachable = [n.name for n in self.nodes if n.name not in reachable]
         if unreachable:
             raise HierarchyError(f"nodes {unreachable} are not reachable from the root")
+        _check_condition(self.goal, "root goal", self.features, list(self.features))
         if self.r_max is not None and not np.isfinite(float(self.r_max)):
             raise HierarchyError(f"r_max must be finite, got {self.r_max!r}")
 
@@ -534,6 +539,7 @@ class Hierarchy:
             "nodes": [n.to_dict() for n in self.nodes],
             "root": list(self.root),
             "r_max": None if self.r_max is None else float(self.r_max),
+            "goal": _condition_to_json(self.goal),
         }
 
     def to_json(self) -> str:
@@ -558,7 +564,7 @@ class Hierarchy:
                 nodes.append(Fragment(d["name"], d["features"], d["actions"], children=d["children"]))
             else:
                 raise HierarchyError(f"unknown node kind {d['kind']!r}")
-        return cls(data["features"], data["actions"], nodes, data["root"], data.get("r_max"))
+        return cls(data["features"], data["actions"], nodes, data["root"], data.get("r_max"), _condition_from_json(data.get("goal")))
 
     @classmethod
     def from_json(cls, text: str) -> Hierarchy:

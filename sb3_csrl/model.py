@@ -356,7 +356,9 @@ class NodeModel:
         self.cont = np.zeros((S, A), dtype=np.float64)
         self.known = np.zeros((S, A), dtype=bool)
         self.values = np.where(self.terminal, 0.0, v_max)
-        self._pending: list[tuple[int, np.ndarray]] = []
+        self._dirty = np.zeros((len(self.actions), self.n_states), dtype=bool)  # rows to re-assemble
+        self._has_dirty = False
+        self.version = 0  # bumped by every re-plan, so caches of this node's policy can tell
         self._reset_links()
         self.replans = 0
         self.backups = 0
@@ -398,16 +400,18 @@ class NodeModel:
         """A count row changed: mark the node rows that read it (the default-action model
         is shared, so it can mark several actions)."""
         for j, index in self._uses.get(key, ()):
-            self._pending.append((j, np.flatnonzero(index == parent)))
+            self._dirty[j] |= index == parent
+            self._has_dirty = True
 
     def reward_changed(self, action: int, parent: int) -> None:
         j = self.action_slot.get(action)
         if j is not None:
-            self._pending.append((j, np.flatnonzero(self.reward_index[j] == parent)))
+            self._dirty[j] |= self.reward_index[j] == parent
+            self._has_dirty = True
 
     @property
     def dirty(self) -> bool:
-        return bool(self._pending)
+        return self._has_dirty
 
     # -- assembly (Theorem 1) and planning -----------------------------------------------------
 
@@ -471,18 +475,21 @@ class NodeModel:
 
     def plan(self) -> None:
         """Bring the values up to date with the counts, re-planning only what changed."""
-        if not self._pending:
+        if not self._has_dirty:
             return
         start = time.perf_counter()
-        pending, self._pending = self._pending, []
         seeds = []
-        for j, states in pending:
+        for j in range(len(self.actions)):
+            states = np.flatnonzero(self._dirty[j])
             if len(states):
                 self._assemble(j, states)
                 seeds.append(states)
+        self._dirty[:] = False
+        self._has_dirty = False
         if seeds:
             self._solve(np.concatenate(seeds))
         self.replans += 1
+        self.version += 1
         self.planning_time += time.perf_counter() - start
 
     def rebuild(self) -> None:
@@ -490,8 +497,10 @@ class NodeModel:
         everything = np.arange(self.n_states, dtype=np.int64)
         for j in range(len(self.actions)):
             self._assemble(j, everything)
-        self._pending = []
+        self._dirty[:] = False
+        self._has_dirty = False
         self._solve(everything)
+        self.version += 1
 
     def _solve(self, seeds: np.ndarray) -> None:
         self.backups += planning.propagate(
@@ -501,7 +510,7 @@ class NodeModel:
 
     def act(self, state: Sequence[int]) -> int:
         """Greedy primitive action of this node at a full feature vector (plans first if needed)."""
-        if self._pending:
+        if self._has_dirty:
             self.plan()
         s = self.state_index(state)
         j = planning.greedy_action(self.nxt, self.prob, self.reward, self.cont, self.known, self.values, self.v_max, s)
@@ -509,7 +518,7 @@ class NodeModel:
 
     def q_values(self, s: np.ndarray) -> np.ndarray:
         """Q values [N, A] at node state indices (vectorized)."""
-        if self._pending:
+        if self._has_dirty:
             self.plan()
         future = (self.prob[s] * self.values[self.nxt[s]]).sum(axis=-1)
         return np.where(self.known[s], self.reward[s] + self.cont[s] * future, self.v_max)

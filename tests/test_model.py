@@ -665,7 +665,9 @@ def test_notification_marks_matching_states(shared_default, action):
             continue
         assert node.dirty, name
         j = node.action_slot[a]
-        pending = Counter((jj, frozenset(st.tolist())) for jj, st in node._pending)
+        # the rows marked for re-assembly, per local action
+        pending = {jj: frozenset(np.flatnonzero(node._dirty[jj]).tolist()) for jj in range(len(node.actions))}
+        pending = {jj: st for jj, st in pending.items() if st}
         # every factor (k, factor_action(k, a)) of (s, a) changed; the node rows that read one
         # are (b, states agreeing with s on Par(C_k, b)) for every local action b using that
         # factor (several b for a shared default model), plus the reward rows of a
@@ -683,9 +685,12 @@ def test_notification_marks_matching_states(shared_default, action):
         reward_states = matching_states(node, h, name, s, h.reward_parent(a))
         expected[(j, reward_states)] += 1
         own.append(reward_states)
-        assert pending == expected, name
+        union: dict[int, frozenset] = {}
+        for (jb, states) in expected:
+            union[jb] = union.get(jb, frozenset()) | states
+        assert pending == union, name
         if shared_default and action in ("a1", "a2") and name == "root":
-            assert {jb for jb, _ in pending} == {node.action_slot[h.action_index(x)] for x in ("a1", "a2")}
+            assert set(pending) == {node.action_slot[h.action_index(x)] for x in ("a1", "a2")}
         node.plan()
         assert not node.dirty
         # the rows that became known are exactly those matching every parent
