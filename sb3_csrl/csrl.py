@@ -52,6 +52,15 @@ class CSRL(BaseAlgorithm):
     :param r_max: largest one-step reward (default: the hierarchy's ``r_max``)
     :param planning: ``"hierarchical"`` (a model per root task, Theorem 1) or ``"global"``
         (one model over all components: the paper's improved Factored R-MAX)
+    :param task_selection: ``"simulation"``: the task-selection SMDP of Algorithms 2 and 3
+        (a unique applicable task is taken directly); ``"input_sets"``: the one task whose
+        input set holds (overlapping input sets are refused)
+    :param num_sim: rollouts per simulated task (NUM_SIM; one suffices where the learned
+        model is deterministic, and is all that is run then)
+    :param num_steps: step limit of a simulated task (NUM_STEPS); beyond it the simulation fails
+    :param smdp_refresh: real steps after which cached simulations are redone (they are
+        also redone whenever a pair becomes known)
+    :param max_smdp_states: states one task-selection SMDP expands at most
     :param tol: value-iteration tolerance
     :param hierarchy: a :class:`Hierarchy` overriding the one the env carries
     :param stats_window_size: episodes averaged for ``rollout/ep_rew_mean``
@@ -73,6 +82,11 @@ class CSRL(BaseAlgorithm):
         gamma: float = 0.99,
         r_max: float | None = None,
         planning: str = "hierarchical",
+        task_selection: str = "simulation",
+        num_sim: int = 20,
+        num_steps: int = 1000,
+        smdp_refresh: int = 1000,
+        max_smdp_states: int = 5000,
         tol: float = 1e-10,
         hierarchy: Hierarchy | None = None,
         stats_window_size: int = 100,
@@ -91,6 +105,11 @@ class CSRL(BaseAlgorithm):
             raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
         if planning not in ("hierarchical", "global"):
             raise ValueError(f"planning must be 'hierarchical' or 'global', got {planning!r}")
+        if task_selection not in ("simulation", "input_sets"):
+            raise ValueError(f"task_selection must be 'simulation' or 'input_sets', got {task_selection!r}")
+        for name, value in (("num_sim", num_sim), ("num_steps", num_steps), ("smdp_refresh", smdp_refresh), ("max_smdp_states", max_smdp_states)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if isinstance(env, str):
             env = gym.make(env)  # SB3 would ask for render_mode="rgb_array", which tabular envs lack
         if isinstance(env, VecEnv) and env.num_envs > 1:
@@ -109,6 +128,9 @@ class CSRL(BaseAlgorithm):
         self.m = int(m)
         self.gamma = float(gamma)
         self.planning = planning
+        self.task_selection = task_selection
+        self.num_sim, self.num_steps = int(num_sim), int(num_steps)
+        self.smdp_refresh, self.max_smdp_states = int(smdp_refresh), int(max_smdp_states)
         self.tol = float(tol)
         if self.env is not None:
             if self.n_envs > 1:
@@ -154,17 +176,24 @@ class CSRL(BaseAlgorithm):
         self.hierarchy = Hierarchy.from_dict(self.hierarchy_spec)
         self._check_spaces(self.hierarchy)
         self.set_random_seed(self.seed)
-        self.rng = np.random.default_rng(self.seed)
+        self.core = CSRLCore(
+            self.hierarchy, self.m, self.gamma, self.r_max, self.planning, self.tol, self.task_selection,
+            self.num_sim, self.num_steps, self.smdp_refresh, self.max_smdp_states, seed=self.seed,
+        )
         if self._rng_state is not None:
-            self.rng.bit_generator.state = self._rng_state
-        self.core = CSRLCore(self.hierarchy, self.m, self.gamma, self.r_max, self.planning, self.tol)
+            self.core.rng.bit_generator.state = self._rng_state
         self.policy = self.policy_class(self.observation_space, self.action_space, self.core)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "core"], []
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "hierarchy", "core", "rng"]
+        return [*super()._excluded_save_params(), "hierarchy", "core"]
+
+    @property
+    def rng(self) -> np.random.Generator:
+        """CSRL's random generator (simulations); saved and restored with the model."""
+        return self.core.rng
 
     # -- learning (Algorithm 1, lines 10-30) -------------------------------------------------------------
 
@@ -187,7 +216,7 @@ class CSRL(BaseAlgorithm):
         :param progress_bar: show SB3's progress bar (tqdm, rich)
         """
         if reset_num_timesteps or self._last_obs is None:
-            self.core.current = None  # the env is about to be reset: no task is running
+            self.core.stack.clear()  # the env is about to be reset: no task is running
         total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         callback.on_training_start(locals(), globals())
         assert self.env is not None, "learn() needs an environment: pass env= or use set_env()"

@@ -62,57 +62,165 @@ class InputSetSelection:
 
 
 class CSRLCore:
-    """Everything CSRL learns: the factored counts, the node models and the running task.
+    """Everything CSRL learns: the factored counts, the node models and the running tasks.
 
     :param hierarchy: the task hierarchy
     :param m: exploration threshold (visits before a parent-action pair is known)
     :param gamma: discount factor
     :param r_max: largest one-step reward (R-MAX optimism: unknown pairs are worth
         ``r_max / (1 - gamma)``)
-    :param planning: ``"hierarchical"`` plans each root task over its own features
-        (Theorem 1); ``"global"`` plans over all components (the paper's improved Factored
-        R-MAX), with termination learned from the environment
+    :param planning: ``"hierarchical"`` plans each leaf task over its own features
+        (Theorem 1) and selects tasks; ``"global"`` plans over all components (the paper's
+        improved Factored R-MAX), with termination from the root goal or learned
+    :param task_selection: ``"simulation"`` (Algorithms 2 and 3) or ``"input_sets"``
+        (the one applicable task; refuses overlapping input sets)
+    :param num_sim: rollouts per SimulateTask (one suffices where the model is deterministic)
+    :param num_steps: step limit of a simulated task (beyond it the simulation fails)
+    :param smdp_refresh: real steps after which cached simulations are redone
+    :param max_smdp_states: states one ConstructSMDP expands at most
+    :param max_cache: cached simulations per parent node at most
     """
 
-    def __init__(self, hierarchy: Hierarchy, m: int, gamma: float, r_max: float, planning: str = "hierarchical", tol: float = 1e-10) -> None:
+    def __init__(
+        self,
+        hierarchy: Hierarchy,
+        m: int,
+        gamma: float,
+        r_max: float,
+        planning: str = "hierarchical",
+        tol: float = 1e-10,
+        task_selection: str = "simulation",
+        num_sim: int = 20,
+        num_steps: int = 1000,
+        smdp_refresh: int = 1000,
+        max_smdp_states: int = 5000,
+        max_cache: int = 200_000,
+        seed: int | None = None,
+    ) -> None:
         if planning not in ("hierarchical", "global"):
             raise ValueError(f"planning must be 'hierarchical' or 'global', got {planning!r}")
+        if task_selection not in ("simulation", "input_sets"):
+            raise ValueError(f"task_selection must be 'simulation' or 'input_sets', got {task_selection!r}")
         self.hierarchy = hierarchy
         self.planning = planning
+        self.task_selection = task_selection
+        self.gamma = gamma
+        self.tol = tol
+        self.num_sim, self.num_steps = num_sim, num_steps
+        self.smdp_refresh, self.max_smdp_states, self.max_cache = smdp_refresh, max_smdp_states, max_cache
+        self.learned_termination = hierarchy.goal is None
+        self.rng = np.random.default_rng(seed)
+        self.steps = 0
         self.model = FactoredModel(hierarchy, m)
-        v_max = r_max / (1.0 - gamma)
-        names = ["root"] if planning == "global" else list(hierarchy.root)
-        self.nodes = {name: NodeModel(self.model, name, gamma, v_max, tol) for name in names}
-        self.selector = None if planning == "global" else InputSetSelection(hierarchy)
-        self.current: str | None = None
+        self.v_max = r_max / (1.0 - gamma)
+        if planning == "global":
+            names = ["root"]
+        else:
+            names = [name for name in hierarchy.executable_tasks() if not hierarchy.is_composite(name)]
+        self.nodes = {name: NodeModel(self.model, name, gamma, self.v_max, tol) for name in names}
+        if planning == "global" and hierarchy.goal is not None:
+            node = self.nodes["root"]
+            cols = node._digits(np.arange(node.n_states, dtype=np.int64))
+            node.terminal = condition_mask(hierarchy.goal, {hierarchy.feature_names[f]: v for f, v in cols.items()}, node.n_states)
+            node.values[node.terminal] = 0.0
+        self.selections: dict[str, Any] = {}
+        self.selector = None
+        if planning == "hierarchical":
+            if task_selection == "simulation":
+                from sb3_csrl.simulation import PackedRootModel
+                from sb3_csrl.smdp import TaskSelection
+
+                self.packed = PackedRootModel(self.model)
+                for name in ["root", *[n for n in hierarchy.executable_tasks() if hierarchy.is_composite(n)]]:
+                    self.selections[name] = TaskSelection(self, name)
+            else:
+                if any(hierarchy.is_composite(n) for n in hierarchy.root):
+                    raise ValueError("task_selection='input_sets' needs leaf tasks at the root; composite tasks need 'simulation'")
+                self.selector = InputSetSelection(hierarchy)
+        self.stack: list[str] = []  # running tasks, from a root child down to a leaf task
+
+    @property
+    def current(self) -> str | None:
+        """The leaf task running now (``None`` between tasks)."""
+        return self.stack[-1] if self.stack else None
 
     # -- acting and learning -----------------------------------------------------------------
 
+    def _goal_holds(self, name: str, state: Sequence[int]) -> bool:
+        node = self.nodes.get(name)
+        if node is not None:
+            return node.is_terminal(state)
+        goal = self.hierarchy.node(name).goal
+        return bool(condition_mask(goal, {f: np.asarray([v]) for f, v in zip(self.hierarchy.feature_names, state)}, 1)[0])
+
+    def _select(self, parent: str, state: Sequence[int]) -> str | None:
+        if self.selector is not None:
+            return self.selector.select(state)
+        return self.selections[parent].choose(tuple(int(v) for v in state))
+
     def act(self, state: Sequence[int]) -> int:
-        """Action for the real current state (selects a task first if none is running)."""
-        if self.selector is None:
+        """Action for the real current state (Algorithm 1, lines 18-24)."""
+        if self.planning == "global":
             return self.nodes["root"].act(state)
-        if self.current is None:
-            self.current = self.selector.select(state)
-        return self.nodes[self.current].act(state)
+        while self.stack and self._goal_holds(self.stack[-1], state):
+            self.stack.pop()  # the task reached its goal: its parent selects again
+        while not self.stack or self.stack[-1] not in self.nodes:
+            parent = self.stack[-1] if self.stack else "root"
+            child = self._select(parent, state)
+            if child is None:
+                if not self.stack:
+                    names = self.hierarchy.feature_names
+                    raise ValueError(
+                        f"no root task can start in state {dict(zip(names, [int(v) for v in state]))}: every "
+                        f"task's input set excludes it or its goal already holds"
+                    )
+                self.stack.pop()  # no child of this composite task can start: it is over
+                continue
+            self.stack.append(child)
+        return self.nodes[self.stack[-1]].act(state)
 
     def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool, episode_end: bool) -> None:
-        """Learn from one real transition and end the task if its goal was reached."""
+        """Learn from one real transition (Algorithm 1, lines 25-28)."""
         self.model.observe(state, action, reward, next_state, terminated)
-        if episode_end or (self.current is not None and self.nodes[self.current].is_terminal(next_state)):
-            self.current = None
+        self.steps += 1
+        if episode_end:
+            self.stack.clear()
 
     def greedy_actions(self, states: np.ndarray) -> np.ndarray:
-        """Greedy actions for feature vectors [N, n_features], each in its own selected task."""
-        if self.selector is None:
+        """Greedy actions for feature vectors [N, n_features], each task selected afresh."""
+        if self.planning == "global":
             return self.nodes["root"].greedy_actions(states)
-        task = self.selector.select_many(states)
+        if self.selector is not None:
+            task = self.selector.select_many(states)
+            names = self.hierarchy.root
+        else:
+            names = list(self.nodes)
+            root = self.selections["root"]
+            applicable = root.applicable(states)
+            task = np.full(states.shape[0], -1, dtype=np.int64)
+            # where exactly one leaf task can start, it is the choice: no SMDP needed
+            unique = applicable.sum(axis=1) == 1
+            leaf_slot = np.array([names.index(c) if c in self.nodes else -1 for c in root.names], dtype=np.int64)
+            task[unique] = leaf_slot[np.argmax(applicable[unique], axis=1)]
+            for i in np.flatnonzero(task < 0).tolist():
+                task[i] = names.index(self.leaf_for(states[i].tolist()))
         actions = np.empty(states.shape[0], dtype=np.int64)
-        for i, name in enumerate(self.hierarchy.root):
+        for i, name in enumerate(names):
             rows = task == i
             if rows.any():
                 actions[rows] = self.nodes[name].greedy_actions(states[rows])
         return actions
+
+    def leaf_for(self, state: Sequence[int]) -> str:
+        """The leaf task that task selection picks in ``state`` (without running it)."""
+        saved, self.stack = self.stack, []
+        saved_rng = self.rng.bit_generator.state
+        try:
+            self.act(state)
+            return self.stack[-1]
+        finally:
+            self.stack = saved
+            self.rng.bit_generator.state = saved_rng
 
     def flush(self) -> None:
         """Plan every node that has pending model changes."""
@@ -127,6 +235,8 @@ class CSRLCore:
             "replans": float(sum(n.replans for n in self.nodes.values())),
             "backups": float(sum(n.backups for n in self.nodes.values())),
             "planning_time": float(sum(n.planning_time for n in self.nodes.values())),
+            "smdp_constructions": float(sum(t.constructions for t in self.selections.values())),
+            "simulations": float(sum(t.simulations for t in self.selections.values())),
         }
 
     # -- persistence (SB3 saves objects with state_dict / load_state_dict) -----------------------
@@ -137,8 +247,13 @@ class CSRLCore:
         out = {f"model.{k}": th.from_numpy(np.ascontiguousarray(v)) for k, v in self.model.state_dict().items()}
         for name, node in self.nodes.items():
             out[f"values.{name}"] = th.from_numpy(node.values.copy())
-        out["current"] = th.tensor(-1 if self.current is None else list(self.nodes).index(self.current))
+        names = self._stack_names()
+        out["stack"] = th.tensor([names.index(n) for n in self.stack], dtype=th.int64)
+        out["steps"] = th.tensor(self.steps)
         return out
+
+    def _stack_names(self) -> list[str]:
+        return ["root", *[n.name for n in self.hierarchy.nodes]]
 
     def load_state_dict(self, state: dict[str, Any], strict: bool = True) -> None:
         expected = {f"values.{name}" for name in self.nodes}
@@ -153,5 +268,6 @@ class CSRLCore:
             if saved.shape != node.values.shape:
                 raise ValueError(f"saved values of node {name!r} have shape {saved.shape}, expected {node.values.shape}")
             node.values[:] = saved
-        current = int(state["current"])
-        self.current = None if current < 0 else list(self.nodes)[current]
+        names = self._stack_names()
+        self.stack = [names[i] for i in state["stack"].tolist()]
+        self.steps = int(state["steps"])

@@ -288,6 +288,22 @@ class Hierarchy:
     def tasks(self) -> list[Task]:
         return [n for n in self.nodes if isinstance(n, Task)]
 
+    def is_composite(self, name: str) -> bool:
+        """A task with child tasks: it runs by selecting among them (its own SMDP)."""
+        return any(isinstance(self._by_name[c], Task) for c in self._by_name[name].children)
+
+    def executable_tasks(self) -> list[str]:
+        """Tasks reachable from the root through tasks (fragments are not executed)."""
+        seen: list[str] = []
+        stack = list(reversed(self.root))
+        while stack:
+            name = stack.pop()
+            if name in seen or not isinstance(self._by_name[name], Task):
+                continue
+            seen.append(name)
+            stack.extend(reversed([c for c in self._by_name[name].children]))
+        return seen
+
     # -- validation ----------------------------------------------------------------------
 
     def _validate(self) -> None:

@@ -150,6 +150,8 @@ class TransitionCounts(_Rows):
                 slot = j
         # A known row changes its distribution unless it only ever saw this value.
         changed = n + 1 >= self.m and not (n >= self.m and slot == 0 and used == 1)
+        # structural: the row became known or its known support grew (not just re-weighted)
+        self.structural = n + 1 == self.m or (n + 1 > self.m and slot < 0)
         if slot < 0:
             if used == counts.shape[0]:
                 for name in ("values", "counts", "probs"):
@@ -249,6 +251,8 @@ class FactoredModel:
             feats = hierarchy.reward_parent(a)
             self._reward_plan.append(tuple(zip(feats, mixed_radix(nvec, feats).tolist())))
         self.subscribers: list[NodeModel] = []
+        self.version = 0  # bumped whenever a known row changed
+        self.structure_version = 0  # bumped when a row became known or its support grew
 
     def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool) -> None:
         """Count one real transition (Algorithm 1, lines 25-28)."""
@@ -259,13 +263,20 @@ class FactoredModel:
             value = 0
             for f, stride in comp_plan:
                 value += next_state[f] * stride
-            if self.transitions[key].add(parent, value):
+            table = self.transitions[key]
+            if table.add(parent, value):
+                self.version += 1
+                self.structure_version += table.structural
                 for node in self.subscribers:
                     node.factor_changed(key, parent)
         parent = 0
         for f, stride in self._reward_plan[action]:
             parent += state[f] * stride
-        if self.rewards[action].add(parent, float(reward), bool(terminated)):
+        rewards = self.rewards[action]
+        known_before = rewards.n_known
+        if rewards.add(parent, float(reward), bool(terminated)):
+            self.version += 1
+            self.structure_version += rewards.n_known != known_before
             for node in self.subscribers:
                 node.reward_changed(action, parent)
 
@@ -285,6 +296,8 @@ class FactoredModel:
         return out
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.version += 1
+        self.structure_version += 1
         for (k, a), table in self.transitions.items():
             prefix = f"transition.{k}.{a}."
             table.load_state_dict({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
