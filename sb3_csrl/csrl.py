@@ -21,7 +21,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_csrl.execution import CSRLCore
+from sb3_csrl.execution import TASK_SELECTIONS, CSRLCore
 from sb3_csrl.hierarchy import Hierarchy, HierarchyError
 from sb3_csrl.policies import TabularPolicy
 from sb3_csrl.wrappers import find_hierarchy
@@ -53,14 +53,18 @@ class CSRL(BaseAlgorithm):
     :param planning: ``"hierarchical"`` (a model per root task, Theorem 1) or ``"global"``
         (one model over all components: the paper's improved Factored R-MAX)
     :param task_selection: ``"simulation"``: the task-selection SMDP of Algorithms 2 and 3
-        (a unique applicable task is taken directly); ``"input_sets"``: the one task whose
-        input set holds (overlapping input sets are refused)
+        (a unique applicable task is taken directly); ``"random"``: uniform among the
+        applicable tasks; ``"input_sets"``: the one task whose input set holds (overlapping
+        input sets are refused)
     :param num_sim: rollouts per simulated task (NUM_SIM; one suffices where the learned
         model is deterministic, and is all that is run then)
     :param num_steps: step limit of a simulated task (NUM_STEPS); beyond it the simulation fails
     :param smdp_refresh: real steps after which cached simulations are redone (they are
         also redone whenever a pair becomes known)
     :param max_smdp_states: states one task-selection SMDP expands at most
+    :param stuck_patience: steps a running task may go without learning anything before its
+        threshold m is raised by one for that task (``None``: never; see
+        :meth:`CSRLCore._watch_progress`)
     :param tol: value-iteration tolerance
     :param hierarchy: a :class:`Hierarchy` overriding the one the env carries
     :param stats_window_size: episodes averaged for ``rollout/ep_rew_mean``
@@ -87,6 +91,7 @@ class CSRL(BaseAlgorithm):
         num_steps: int = 1000,
         smdp_refresh: int = 1000,
         max_smdp_states: int = 5000,
+        stuck_patience: int | None = 300,
         tol: float = 1e-10,
         hierarchy: Hierarchy | None = None,
         stats_window_size: int = 100,
@@ -105,8 +110,8 @@ class CSRL(BaseAlgorithm):
             raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
         if planning not in ("hierarchical", "global"):
             raise ValueError(f"planning must be 'hierarchical' or 'global', got {planning!r}")
-        if task_selection not in ("simulation", "input_sets"):
-            raise ValueError(f"task_selection must be 'simulation' or 'input_sets', got {task_selection!r}")
+        if task_selection not in TASK_SELECTIONS:
+            raise ValueError(f"task_selection must be one of {TASK_SELECTIONS}, got {task_selection!r}")
         for name, value in (("num_sim", num_sim), ("num_steps", num_steps), ("smdp_refresh", smdp_refresh), ("max_smdp_states", max_smdp_states)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -131,6 +136,9 @@ class CSRL(BaseAlgorithm):
         self.task_selection = task_selection
         self.num_sim, self.num_steps = int(num_sim), int(num_steps)
         self.smdp_refresh, self.max_smdp_states = int(smdp_refresh), int(max_smdp_states)
+        if stuck_patience is not None and (isinstance(stuck_patience, bool) or not isinstance(stuck_patience, (int, np.integer)) or stuck_patience < 1):
+            raise ValueError(f"stuck_patience must be None or an integer >= 1, got {stuck_patience!r}")
+        self.stuck_patience = stuck_patience
         self.tol = float(tol)
         if self.env is not None:
             if self.n_envs > 1:
@@ -178,7 +186,8 @@ class CSRL(BaseAlgorithm):
         self.set_random_seed(self.seed)
         self.core = CSRLCore(
             self.hierarchy, self.m, self.gamma, self.r_max, self.planning, self.tol, self.task_selection,
-            self.num_sim, self.num_steps, self.smdp_refresh, self.max_smdp_states, seed=self.seed,
+            self.num_sim, self.num_steps, self.smdp_refresh, self.max_smdp_states,
+            stuck_patience=self.stuck_patience, seed=self.seed,
         )
         if self._rng_state is not None:
             self.core.rng.bit_generator.state = self._rng_state

@@ -61,6 +61,10 @@ class InputSetSelection:
         return self.hierarchy.root[int(self.select_many(np.asarray([state], dtype=np.int64))[0])]
 
 
+TASK_SELECTIONS = ("simulation", "random", "input_sets")
+MAX_THRESHOLD_RAISES = 4
+
+
 class CSRLCore:
     """Everything CSRL learns: the factored counts, the node models and the running tasks.
 
@@ -72,13 +76,16 @@ class CSRLCore:
     :param planning: ``"hierarchical"`` plans each leaf task over its own features
         (Theorem 1) and selects tasks; ``"global"`` plans over all components (the paper's
         improved Factored R-MAX), with termination from the root goal or learned
-    :param task_selection: ``"simulation"`` (Algorithms 2 and 3) or ``"input_sets"``
-        (the one applicable task; refuses overlapping input sets)
+    :param task_selection: ``"simulation"`` (Algorithms 2 and 3), ``"random"`` (uniform
+        among the applicable tasks, the paper's "Random" baselines) or ``"input_sets"`` (the
+        one applicable task; refuses overlapping input sets)
     :param num_sim: rollouts per SimulateTask (one suffices where the model is deterministic)
     :param num_steps: step limit of a simulated task (beyond it the simulation fails)
     :param smdp_refresh: real steps after which cached simulations are redone
     :param max_smdp_states: states one ConstructSMDP expands at most
     :param max_cache: cached simulations per parent node at most
+    :param stuck_patience: steps a running task may go without any change to its known
+        pairs before its threshold is raised (``None``: never, the paper's fixed m)
     """
 
     def __init__(
@@ -95,12 +102,13 @@ class CSRLCore:
         smdp_refresh: int = 1000,
         max_smdp_states: int = 5000,
         max_cache: int = 200_000,
+        stuck_patience: int | None = 300,
         seed: int | None = None,
     ) -> None:
         if planning not in ("hierarchical", "global"):
             raise ValueError(f"planning must be 'hierarchical' or 'global', got {planning!r}")
-        if task_selection not in ("simulation", "input_sets"):
-            raise ValueError(f"task_selection must be 'simulation' or 'input_sets', got {task_selection!r}")
+        if task_selection not in TASK_SELECTIONS:
+            raise ValueError(f"task_selection must be one of {TASK_SELECTIONS}, got {task_selection!r}")
         self.hierarchy = hierarchy
         self.planning = planning
         self.task_selection = task_selection
@@ -117,7 +125,7 @@ class CSRLCore:
             names = ["root"]
         else:
             names = [name for name in hierarchy.executable_tasks() if not hierarchy.is_composite(name)]
-        self.nodes = {name: NodeModel(self.model, name, gamma, self.v_max, tol) for name in names}
+        self.nodes = {name: NodeModel(self.model, name, gamma, self.v_max, tol, self.learned_termination) for name in names}
         if planning == "global" and hierarchy.goal is not None:
             node = self.nodes["root"]
             cols = node._digits(np.arange(node.n_states, dtype=np.int64))
@@ -126,7 +134,7 @@ class CSRLCore:
         self.selections: dict[str, Any] = {}
         self.selector = None
         if planning == "hierarchical":
-            if task_selection == "simulation":
+            if task_selection in ("simulation", "random"):
                 from sb3_csrl.simulation import PackedRootModel
                 from sb3_csrl.smdp import TaskSelection
 
@@ -138,6 +146,11 @@ class CSRLCore:
                     raise ValueError("task_selection='input_sets' needs leaf tasks at the root; composite tasks need 'simulation'")
                 self.selector = InputSetSelection(hierarchy)
         self.stack: list[str] = []  # running tasks, from a root child down to a leaf task
+        self.stuck_patience = stuck_patience
+        self.threshold_raises = 0
+        self._watch_leaf: str | None = None
+        self._watch_step = 0
+        self._watch_changes = 0
 
     @property
     def current(self) -> str | None:
@@ -177,7 +190,28 @@ class CSRLCore:
                 self.stack.pop()  # no child of this composite task can start: it is over
                 continue
             self.stack.append(child)
-        return self.nodes[self.stack[-1]].act(state)
+        node = self.nodes[self.stack[-1]]
+        node.plan()
+        self._watch_progress(self.stack[-1], node)
+        return node.act(state)
+
+    def _watch_progress(self, leaf: str, node: NodeModel) -> None:
+        """Raise a leaf's threshold when it runs ``stuck_patience`` steps and learns nothing.
+
+        A running task whose model stops changing while its goal is not reached believes the
+        goal unreachable (every reachable pair known, none leading there): with m=1 in a
+        stochastic domain, a pair sampled once can look wrong for good. Requiring one more
+        sample of such pairs (at most ``MAX_THRESHOLD_RAISES`` times) lets R-MAX optimism
+        send the agent back to them. ``stuck_patience=None`` keeps the paper's fixed m.
+        """
+        if self.stuck_patience is None:
+            return
+        if leaf != self._watch_leaf or node.known_changes != self._watch_changes:
+            self._watch_leaf, self._watch_step, self._watch_changes = leaf, self.steps, node.known_changes
+        elif self.steps - self._watch_step > self.stuck_patience and node.m_local < self.model.m + MAX_THRESHOLD_RAISES:
+            node.raise_threshold()
+            self.threshold_raises += 1
+            self._watch_step, self._watch_changes = self.steps, node.known_changes
 
     def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool, episode_end: bool) -> None:
         """Learn from one real transition (Algorithm 1, lines 25-28)."""
@@ -185,6 +219,7 @@ class CSRLCore:
         self.steps += 1
         if episode_end:
             self.stack.clear()
+            self._watch_leaf = None
 
     def greedy_actions(self, states: np.ndarray) -> np.ndarray:
         """Greedy actions for feature vectors [N, n_features], each task selected afresh."""
@@ -237,6 +272,7 @@ class CSRLCore:
             "planning_time": float(sum(n.planning_time for n in self.nodes.values())),
             "smdp_constructions": float(sum(t.constructions for t in self.selections.values())),
             "simulations": float(sum(t.simulations for t in self.selections.values())),
+            "threshold_raises": float(self.threshold_raises),
         }
 
     # -- persistence (SB3 saves objects with state_dict / load_state_dict) -----------------------
@@ -247,6 +283,7 @@ class CSRLCore:
         out = {f"model.{k}": th.from_numpy(np.ascontiguousarray(v)) for k, v in self.model.state_dict().items()}
         for name, node in self.nodes.items():
             out[f"values.{name}"] = th.from_numpy(node.values.copy())
+            out[f"threshold.{name}"] = th.tensor(node.m_local)
         names = self._stack_names()
         out["stack"] = th.tensor([names.index(n) for n in self.stack], dtype=th.int64)
         out["steps"] = th.tensor(self.steps)
@@ -263,6 +300,7 @@ class CSRLCore:
         arrays = {k[len("model.") :]: v.numpy() for k, v in state.items() if k.startswith("model.")}
         self.model.load_state_dict(arrays)
         for name, node in self.nodes.items():
+            node.m_local = int(state.get(f"threshold.{name}", th.tensor(node.m_local)))
             node.rebuild()
             saved = state[f"values.{name}"].numpy()
             if saved.shape != node.values.shape:

@@ -315,8 +315,11 @@ class NodeModel:
     is a learned environment termination. ``name="root"`` gives the global model.
     """
 
-    def __init__(self, model: FactoredModel, name: str, gamma: float, v_max: float, tol: float = 1e-10) -> None:
+    def __init__(self, model: FactoredModel, name: str, gamma: float, v_max: float, tol: float = 1e-10, learned_termination: bool = True) -> None:
         h = model.hierarchy
+        self.learned_termination = learned_termination  # False: the root goal says when episodes end
+        self.m_local = model.m  # this node's threshold; raised when the node is stuck (see raise_threshold)
+        self.known_changes = 0  # rows that switched between known and unknown, ever
         self.model = model
         self.name = name
         self.gamma = gamma
@@ -433,7 +436,7 @@ class NodeModel:
         a = int(self.actions[j])
         rewards = self.model.rewards[a]
         rows = rewards.lookup(self.reward_index[j][states])
-        known = rewards.known[rows]
+        known = rewards.total[rows] >= self.m_local
         reward = rewards.mean_reward[rows]
         done = rewards.done_prob[rows]
         nxt = np.zeros((len(states), 1), dtype=np.int64)
@@ -441,7 +444,7 @@ class NodeModel:
         for (key, index), offset in zip(self.parent_index[j], self.component_offset):
             table = self.model.transitions[key]
             rows = table.lookup(index[states])
-            known &= table.known[rows]
+            known &= table.total[rows] >= self.m_local
             values, probs = offset[table.values[rows]], table.probs[rows]
             if values.shape[1] == 1:
                 nxt = nxt + values
@@ -465,7 +468,8 @@ class NodeModel:
             self.nxt[states, j, width:] = 0
             self.prob[states, j, width:] = 0.0
         self.reward[states, j] = reward
-        self.cont[states, j] = self.gamma * (1.0 - done)
+        self.cont[states, j] = self.gamma * (1.0 - done) if self.learned_termination else self.gamma
+        self.known_changes += int(np.count_nonzero(self.known[states, j] != known))
         self.known[states, j] = known
         planning.relink(states, j, self.nxt, self.prob, self.known, self.head, self.edge_next, self.edge_prev, self.edge_target)
 
@@ -514,6 +518,16 @@ class NodeModel:
         self._has_dirty = False
         self._solve(everything)
         self.version += 1
+
+    def raise_threshold(self) -> None:
+        """Require one more sample before a pair counts as known in this node, and re-plan.
+
+        With m=1 in a stochastic domain one unlucky sample (a slip) can make a pair look
+        like a no-op for good; if that cuts every path to the goal, the node is stuck with
+        nothing left to explore. The pairs seen fewest times become optimistic again.
+        """
+        self.m_local += 1
+        self.rebuild()
 
     def _solve(self, seeds: np.ndarray) -> None:
         self.backups += planning.propagate(

@@ -233,5 +233,9 @@ class TaskSelection:
         return children[int(np.flatnonzero(q[rows] >= best - 1e-9)[0])]
 
     def choose(self, state: tuple[int, ...]) -> str | None:
+        """The child task to run next from the real ``state`` (``None``: none can start)."""
+        if self.core.task_selection == "random":
+            candidates = np.flatnonzero(self.applicable(np.asarray([state], dtype=np.int64))[0])
+            return None if len(candidates) == 0 else self.names[int(self.core.rng.choice(candidates))]
         i = self.best_child(state)
         return None if i is None else self.names[i]

@@ -1,0 +1,720 @@
+"""The household robot of CSRL (Li, Narayan & Leong, 2017): a grid version of the paper's Webots experiment."""
+
+from __future__ import annotations
+
+from contextlib import closing
+from io import StringIO
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces, utils
+
+if TYPE_CHECKING:  # pragma: no cover
+    from sb3_csrl.hierarchy import Hierarchy
+
+WIDTH = 20
+HEIGHT = 20
+N_CELLS = WIDTH * HEIGHT
+N_ORIENTATIONS = 4
+N_PAIRS = N_CELLS * N_ORIENTATIONS  # (cell, orientation) pairs, index ``cell * 4 + orientation``
+
+#: Orientations: 0 north (y + 1), 1 east (x + 1), 2 south (y - 1), 3 west (x - 1).
+ORIENTATION_NAMES = ["north", "east", "south", "west"]
+NORTH, EAST, SOUTH, WEST = range(4)
+_DELTAS = {NORTH: (0, 1), EAST: (1, 0), SOUTH: (0, -1), WEST: (-1, 0)}
+ARROWS = "^>v<"
+
+#: The ten task flags, in observation order.
+TASK_FLAGS = [
+    "tv_off",
+    "light_off",
+    "table_clean",
+    "dishes_washed",
+    "fridge_closed",
+    "stove_off",
+    "bed_made",
+    "curtains_closed",
+    "mail_fetched",
+    "mail_delivered",
+]
+N_TASKS = len(TASK_FLAGS)
+FETCH, DELIVER = TASK_FLAGS.index("mail_fetched"), TASK_FLAGS.index("mail_delivered")
+
+#: Observation features, in observation order, with their cardinalities.
+FEATURES = {"cell": N_CELLS, "orientation": N_ORIENTATIONS, **{flag: 2 for flag in TASK_FLAGS}}
+NVEC = tuple(FEATURES.values())
+
+ROOMS = ["living_room", "kitchen", "bedroom", "yard"]
+TASK_ACTION_NAMES = [
+    "turn_off_tv",
+    "turn_off_light",
+    "clean_table",
+    "wash_dishes",
+    "close_fridge",
+    "turn_off_stove",
+    "make_bed",
+    "close_curtains",
+    "fetch_mail",
+    "deliver_mail",
+]
+DOOR_ACTION_NAMES = [f"door_{room}" for room in ROOMS]
+
+#: Action names; the position in the list is the environment's action id.
+ACTION_NAMES = ["forward", "turn_left", "turn_right", *TASK_ACTION_NAMES, *DOOR_ACTION_NAMES]
+FORWARD, TURN_LEFT, TURN_RIGHT = range(3)
+FIRST_TASK_ACTION = 3  # task action of flag i: 3 + i
+FIRST_DOOR_ACTION = FIRST_TASK_ACTION + N_TASKS  # door action of room r: 13 + r
+#: The actions that only change (cell, orientation): the three moves and the four door actions.
+NAVIGATION_ACTIONS = (FORWARD, TURN_LEFT, TURN_RIGHT, *range(FIRST_DOOR_ACTION, FIRST_DOOR_ACTION + len(ROOMS)))
+
+#: Free rectangles (x0, x1, y0, y1), bounds included.
+ROOM_BOUNDS = {
+    "living_room": (0, 8, 12, 19),
+    "kitchen": (10, 19, 12, 19),
+    "bedroom": (0, 8, 0, 7),
+    "yard": (10, 19, 0, 7),
+}
+CORRIDOR_BOUNDS = (0, 19, 9, 10)
+#: Each room's door: a cell of the wall between the room and the corridor.
+DOORS = {"living_room": (4, 11), "kitchen": (15, 11), "bedroom": (4, 8), "yard": (15, 8)}
+
+#: Task spots in flag order: (object letter, robot cell (x, y), robot orientation, room). The
+#: object is the wall or border cell in front of the robot.
+TASK_SPOTS = [
+    ("V", (2, 19), NORTH, "living_room"),  # television on the north wall
+    ("L", (8, 17), EAST, "living_room"),  # light switch on the wall to the kitchen
+    ("T", (0, 14), WEST, "living_room"),  # table against the west wall
+    ("D", (12, 19), NORTH, "kitchen"),  # sink with the dishes
+    ("F", (19, 16), EAST, "kitchen"),  # fridge
+    ("S", (16, 19), NORTH, "kitchen"),  # stove
+    ("B", (0, 4), WEST, "bedroom"),  # bed
+    ("C", (4, 0), SOUTH, "bedroom"),  # window curtains
+    ("M", (19, 2), EAST, "yard"),  # mailbox at the gate
+    ("P", (10, 5), WEST, "yard"),  # porch: where the mail is delivered
+]
+TASK_ROOMS = [room for _, _, _, room in TASK_SPOTS]
+TASK_NODE_NAMES = ["tv", "light", "table", "dishes", "fridge", "stove", "bed", "curtains", "fetch_mail", "deliver_mail"]
+
+REWARD_STEP = -1.0
+REWARD_TASK = 40.0
+REWARD_WRONG = -5.0
+
+
+def cell_index(x: int, y: int) -> int:
+    """Cell index of (x, y): ``y * 20 + x``."""
+    return y * WIDTH + x
+
+
+def cell_xy(cell: int) -> tuple[int, int]:
+    """(x, y) of a cell index."""
+    return int(cell) % WIDTH, int(cell) // WIDTH
+
+
+def pair_index(cell: int, orientation: int) -> int:
+    """Index of a (cell, orientation) pair: ``cell * 4 + orientation``."""
+    return int(cell) * N_ORIENTATIONS + int(orientation)
+
+
+def _rect_cells(x0: int, x1: int, y0: int, y1: int) -> list[int]:
+    return [cell_index(x, y) for y in range(y0, y1 + 1) for x in range(x0, x1 + 1)]
+
+
+#: The free cells of each room, sorted.
+ROOM_CELLS = {room: _rect_cells(*bounds) for room, bounds in ROOM_BOUNDS.items()}
+CORRIDOR_CELLS = _rect_cells(*CORRIDOR_BOUNDS)
+#: ``REGION[cell]``: the room index 0..3, 4 for the corridor, -1 for a wall or door cell.
+REGION = np.full(N_CELLS, -1, dtype=np.int64)
+for _r, _room in enumerate(ROOMS):
+    REGION[ROOM_CELLS[_room]] = _r
+REGION[CORRIDOR_CELLS] = len(ROOMS)
+REGION_NAMES = [*ROOMS, "corridor"]
+#: ``BLOCKED[cell]``: a wall or door cell (never occupied).
+BLOCKED = REGION < 0
+FREE_CELLS = np.flatnonzero(~BLOCKED)
+DOOR_CELLS = np.array([cell_index(*DOORS[room]) for room in ROOMS], dtype=np.int64)
+#: ``SPOT_PAIRS[i]``: the (cell, orientation) pair index where task ``i``'s action works.
+SPOT_PAIRS = np.array([pair_index(cell_index(*xy), o) for _, xy, o, _ in TASK_SPOTS], dtype=np.int64)
+
+
+def _ahead(cell: int, orientation: int) -> int | None:
+    """The cell in front of ``cell`` (``None`` beyond the border)."""
+    x, y = cell_xy(cell)
+    dx, dy = _DELTAS[orientation]
+    nx, ny = x + dx, y + dy
+    return cell_index(nx, ny) if 0 <= nx < WIDTH and 0 <= ny < HEIGHT else None
+
+
+def _build_tables() -> tuple[np.ndarray, np.ndarray]:
+    """``FORWARD_CELL[cell, o]`` and ``DOOR_PAIR[room, pair]`` (no effect: the same cell / pair)."""
+    forward = np.tile(np.arange(N_CELLS, dtype=np.int64)[:, None], (1, N_ORIENTATIONS))
+    door = np.tile(np.arange(N_PAIRS, dtype=np.int64), (len(ROOMS), 1))
+    door_room = {int(c): r for r, c in enumerate(DOOR_CELLS)}
+    for cell in FREE_CELLS.tolist():
+        for o in range(N_ORIENTATIONS):
+            ahead = _ahead(cell, o)
+            if ahead is None:
+                continue
+            if not BLOCKED[ahead]:
+                forward[cell, o] = ahead
+            elif ahead in door_room:
+                beyond = _ahead(ahead, o)
+                if beyond is not None and not BLOCKED[beyond]:
+                    door[door_room[ahead], pair_index(cell, o)] = pair_index(beyond, o)
+    return forward, door
+
+
+FORWARD_CELL, DOOR_PAIR = _build_tables()
+_PAIRS = np.arange(N_PAIRS, dtype=np.int64)
+#: Successful move of each (cell, orientation) pair: forward, turn_left, turn_right.
+_MOVE_PAIR = np.stack(
+    [
+        FORWARD_CELL[_PAIRS // 4, _PAIRS % 4] * 4 + _PAIRS % 4,
+        _PAIRS // 4 * 4 + (_PAIRS % 4 + 3) % 4,
+        _PAIRS // 4 * 4 + (_PAIRS % 4 + 1) % 4,
+    ]
+)
+_MOVE_PAIR[:, np.repeat(BLOCKED, 4)] = _PAIRS[np.repeat(BLOCKED, 4)]  # wall cells: no effect
+_FORWARD_LIST = _MOVE_PAIR[0].tolist()  # plain lists: faster scalar look-ups in step()
+_DOOR_LIST = DOOR_PAIR.tolist()
+_SPOT_LIST = SPOT_PAIRS.tolist()
+_BLOCKED_LIST = BLOCKED.tolist()
+
+
+def _build_map() -> list[str]:
+    """ASCII map rows, north (y=19) at the top, framed by the border (y=20 and y=-1, x=-1 and x=20).
+
+    ``#`` wall, ``=`` door, ``.`` free cell; task objects are letters on the wall cell in front of
+    their spot.
+    """
+    grid = {}
+    for y in range(-1, HEIGHT + 1):
+        for x in range(-1, WIDTH + 1):
+            inside = 0 <= x < WIDTH and 0 <= y < HEIGHT
+            grid[x, y] = "." if inside and not BLOCKED[cell_index(x, y)] else "#"
+    for x, y in DOORS.values():
+        grid[x, y] = "="
+    for letter, (x, y), o, _ in TASK_SPOTS:
+        dx, dy = _DELTAS[o]
+        grid[x + dx, y + dy] = letter
+    return ["".join(grid[x, y] for x in range(-1, WIDTH + 1)) for y in range(HEIGHT, -2, -1)]
+
+
+MAP = _build_map()
+
+
+class NavigationTables(NamedTuple):
+    """Exact dynamics of the navigation and door actions over the 1600 (cell, orientation) pairs.
+
+    Action ``actions[j]`` taken in pair ``i`` leads to pair ``next_pair[j, i]`` with probability
+    ``success[j, i]`` and leaves the pair unchanged otherwise. Where the action has no effect (a
+    blocked forward, a door action away from its door, any action on a wall cell)
+    ``next_pair[j, i] == i`` and ``success[j, i] == 0``. The flags never change.
+    """
+
+    actions: tuple[int, ...]
+    next_pair: np.ndarray  # int64[7, 1600]
+    success: np.ndarray  # float64[7, 1600]
+
+
+def navigation_tables(slip: float = 0.1) -> NavigationTables:
+    """The :class:`NavigationTables` for a slip probability (vectorized, no state enumeration)."""
+    next_pair = np.concatenate([_MOVE_PAIR, DOOR_PAIR])
+    moves = next_pair != _PAIRS[None, :]
+    success = np.where(moves, 1.0, 0.0)
+    success[:3] *= 1.0 - slip
+    return NavigationTables(NAVIGATION_ACTIONS, next_pair, success)
+
+
+def spot_distances(slip: float = 0.1) -> np.ndarray:
+    """``float64[10, 1600]``: the least expected number of steps from each (cell, orientation)
+    pair to the spot of each task (``inf`` from wall cells).
+
+    Every navigation action either reaches its intended pair (probability ``P``) or changes
+    nothing, so the Bellman equation ``V(i) = max_a [-1 + P V(n) + (1 - P) V(i)]`` is equivalent to
+    ``V(i) = max_a [V(n) - 1 / P]``: a deterministic shortest path with edge costs ``1 / P``
+    (``1 / (1 - slip)`` for forward and turns, 1 for the door actions), solved here exactly by
+    Bellman-Ford over all ten targets at once.
+    """
+    tables = navigation_tables(slip)
+    valid = tables.success > 0
+    cost = np.where(valid, 1.0 / np.where(valid, tables.success, 1.0), np.inf)
+    dist = np.full((N_TASKS, N_PAIRS), np.inf)
+    dist[np.arange(N_TASKS), SPOT_PAIRS] = 0.0
+    for _ in range(N_PAIRS):
+        new = np.minimum(dist, (cost[None, :, :] + dist[:, tables.next_pair]).min(axis=1))
+        if np.array_equal(new, dist):
+            break
+        dist = new
+    return dist
+
+
+def _eligible(mask: int, task: int) -> bool:
+    """Whether task ``task`` can be completed next from the flag bitmask ``mask``."""
+    return not (mask >> task) & 1 and (task != DELIVER or (mask >> FETCH) & 1)
+
+
+def _spot_values(dist: np.ndarray) -> np.ndarray:
+    """``W[mask, s]``: the optimal value standing on task ``s``'s spot with flags ``mask``
+    (bit ``i`` = flag ``i``). A DP over subsets, from the full mask down."""
+    full = (1 << N_TASKS) - 1
+    between = dist[:, SPOT_PAIRS].T  # between[s, t]: expected steps from spot s to spot t
+    w = np.full((full + 1, N_TASKS), -np.inf)
+    w[full] = 0.0
+    for mask in range(full - 1, -1, -1):
+        for t in range(N_TASKS):
+            if _eligible(mask, t):
+                np.maximum(w[mask], REWARD_TASK - between[:, t] + w[mask | (1 << t), t], out=w[mask])
+    return w
+
+
+class HouseholdEnv(gym.Env):
+    """
+    A household robot navigates a four-room house to do ten chores.
+
+    ## Description
+    This is a grid version of the household robot experiment of CSRL (Li, Narayan & Leong,
+    2017) [<a href="#hh_ref1">1</a>], which the paper ran in the Webots simulator. The robot
+    lives on a 20x20 grid with four rooms (living room, kitchen, bedroom, yard) around a
+    corridor. Each room has one door onto the corridor that opens only with that room's door
+    action. In the rooms there are ten chores, each done by one action at a fixed cell and
+    facing (the object is in front of the robot): in the living room turn off the television,
+    turn off the light and clean the table; in the kitchen wash the dishes, close the fridge and
+    turn off the stove; in the bedroom make the bed and close the curtains; in the yard fetch the
+    mail from the mailbox, then deliver it to the porch. The episode ends when all ten are done.
+
+    Navigation is stochastic (a move or turn fails with probability ``slip`` and then changes
+    nothing); door and task actions are deterministic. The state space has 400 * 4 * 2**10 =
+    1,638,400 states. Its exact model is given in factored form: the true dynamic Bayesian
+    network (:func:`household_dbn`), the distribution of one transition
+    (:meth:`transition_distribution`), vectorized navigation tables over the 1600
+    (cell, orientation) pairs (:func:`navigation_tables`) and the exact optimal mean return
+    (:meth:`optimal_mean_return`).
+
+    ## Map
+
+        ###V#########D###S####      y = 20 (border)
+        #.........#..........#      y = 19
+        #.........#..........#
+        #.........L..........#
+        #.........#..........F
+        #.........#..........#
+        T.........#..........#
+        #.........#..........#
+        #.........#..........#      y = 12
+        #####=##########=#####      y = 11: walls, living room and kitchen doors
+        #....................#      y = 10: corridor
+        #....................#      y = 9:  corridor
+        #####=##########=#####      y = 8:  walls, bedroom and yard doors
+        #.........#..........#      y = 7
+        #.........#..........#
+        #.........P..........#
+        B.........#..........#
+        #.........#..........#
+        #.........#..........M
+        #.........#..........#
+        #.........#..........#      y = 0
+        #####C################      y = -1 (border)
+        x = -1 ............. 20
+
+    Cells are ``(x, y)`` with ``x`` from west (0) to east (19) and ``y`` from south (0) to north
+    (19); the cell index is ``y * 20 + x``. ``.`` is a free cell, ``#`` a wall (or the border),
+    ``=`` a door; wall and door cells are never occupied, and 344 cells are free:
+
+    - living room ``x = 0..8, y = 12..19``, door ``(4, 11)``;
+    - kitchen ``x = 10..19, y = 12..19``, door ``(15, 11)``;
+    - bedroom ``x = 0..8, y = 0..7``, door ``(4, 8)``;
+    - yard ``x = 10..19, y = 0..7``, door ``(15, 8)``;
+    - corridor ``x = 0..19, y = 9..10``.
+
+    The walls are the rows ``y = 11`` and ``y = 8`` and the column ``x = 9`` (for ``y = 0..7``
+    and ``y = 12..19``). The letters are the task objects, on the wall cell in front of the
+    robot's spot (task: spot (x, y), facing): V television (2, 19) north, L light switch (8, 17)
+    east, T table (0, 14) west, D dishes (12, 19) north, F fridge (19, 16) east, S stove
+    (16, 19) north, B bed (0, 4) west, C curtains (4, 0) south, M mailbox (19, 2) east (fetch
+    the mail), P porch (10, 5) west (deliver the mail). In the ansi render a done task's letter
+    is lowercase and the robot is an arrow ``^ > v <`` showing its orientation.
+
+    ## Action Space
+    The action space is `Discrete(17)` (names in ``ACTION_NAMES``):
+
+    - 0: forward, 1: turn_left, 2: turn_right
+    - 3: turn_off_tv, 4: turn_off_light, 5: clean_table, 6: wash_dishes, 7: close_fridge,
+      8: turn_off_stove, 9: make_bed, 10: close_curtains, 11: fetch_mail, 12: deliver_mail
+    - 13: door_living_room, 14: door_kitchen, 15: door_bedroom, 16: door_yard
+
+    ``forward`` moves one cell in the facing direction with probability ``1 - slip`` and
+    otherwise stays; with a wall, a door or the border ahead it always stays. A turn changes the
+    orientation by a quarter turn with probability ``1 - slip`` and otherwise changes nothing. A
+    door is not passable by ``forward``: a room's door action, taken on the cell directly in
+    front of that room's door (on either side) while facing the door, moves the robot through
+    the door to the cell on the other side, keeping its orientation (deterministic). Elsewhere,
+    or with another room's door action, it does nothing. A task action sets its flag when the
+    robot is on the task's spot with the task's orientation and the flag is 0;
+    ``deliver_mail`` also needs ``mail_fetched == 1``. Otherwise it does nothing.
+
+    ## Observation Space
+    The observation is a `MultiDiscrete([400, 4, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2])` int64 vector of
+    twelve features (names and cardinalities in ``FEATURES``), in this order:
+
+    - ``cell``: the robot's cell index ``y * 20 + x`` (0..399, never a wall or door cell)
+    - ``orientation``: 0 north, 1 east, 2 south, 3 west
+    - the ten task flags (1 = done): ``tv_off``, ``light_off``, ``table_clean``,
+      ``dishes_washed``, ``fridge_closed``, ``stove_off``, ``bed_made``, ``curtains_closed``,
+      ``mail_fetched``, ``mail_delivered``
+
+    ## Rewards
+    - -1 for every navigation action (forward, turn_left, turn_right) and door action, whether
+      or not it has an effect.
+    - +40 for a task action that completes its task.
+    - -5 for a task action in a wrong place, facing or state (task already done, or delivering
+      the mail before fetching it). The state is then unchanged.
+
+    ## Starting State
+    The robot starts on a uniformly random free cell (any room or the corridor: 344 cells) with a
+    uniformly random orientation, all ten flags 0.
+
+    ## Episode End
+    - Termination: the action that sets the last of the ten flags.
+    - Truncation: after 1000 steps when made with ``gymnasium.make("CSRL/Household-v0")``
+      (a `TimeLimit` applied at registration; the bare class has no step cap).
+
+    ## Information
+    ``reset`` and ``step`` return an empty info dict (kept cheap for fast benchmarks).
+
+    ## Arguments
+
+    ```python
+    import gymnasium as gym
+    import csrl_envs  # registers the environment
+    env = gym.make("CSRL/Household-v0", render_mode="ansi", slip=0.1)
+    ```
+
+    `render_mode=None`: ``"ansi"`` makes :meth:`render` return a text picture of the house with
+    the robot as a highlighted arrow, pending task objects as capital letters and done ones in
+    lowercase, followed by a status line.
+
+    `slip=0.1`: the probability that a forward or turn action fails (``0 <= slip < 1``).
+
+    ``reset(options={"state": [cell, orientation, *flags]})`` starts from a given state instead
+    of a random one (for tests and evaluations).
+
+    ## References
+    <a id="hh_ref1"></a>[1] Y. Li, A. Narayan and T.-Y. Leong, "An Efficient Approach to
+    Model-Based Hierarchical Reinforcement Learning," AAAI 2017.
+
+    ## Version History
+    * v0: Initial version release
+    """
+
+    metadata = {"render_modes": ["ansi"], "render_fps": 4}
+
+    def __init__(self, render_mode: str | None = None, slip: float = 0.1):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        if not 0.0 <= float(slip) < 1.0:
+            raise ValueError(f"slip must be in [0, 1), got {slip!r}")
+        self.render_mode = render_mode
+        self.slip = float(slip)
+        self.observation_space = spaces.MultiDiscrete(NVEC, dtype=np.int64)
+        self.action_space = spaces.Discrete(len(ACTION_NAMES))
+        self._pair = pair_index(int(FREE_CELLS[0]), NORTH)
+        self._flags = [0] * N_TASKS
+        self._n_done = 0
+        self._state = np.zeros(len(NVEC), dtype=np.int64)
+        self.last_action: int | None = None
+        self._values: np.ndarray | None = None  # cached DP tables of optimal_value()
+        self._dist: np.ndarray | None = None
+        self._tables: NavigationTables | None = None
+
+    # -- state access --------------------------------------------------------------------
+
+    @property
+    def cell(self) -> int:
+        return self._pair >> 2
+
+    @property
+    def orientation(self) -> int:
+        return self._pair & 3
+
+    def get_state(self) -> np.ndarray:
+        """The current state as a feature vector (same as the observation; a fresh array)."""
+        return self._state.copy()
+
+    def set_state(self, state: Any) -> None:
+        """Set the state from a feature vector ``[cell, orientation, *flags]`` (checked: in the
+        space, and the cell is free)."""
+        values = np.asarray(state, dtype=np.int64).reshape(-1)
+        if values.shape != (len(NVEC),) or not self.observation_space.contains(values):
+            raise ValueError(f"invalid state {state!r}: must lie in {self.observation_space}")
+        if BLOCKED[values[0]]:
+            raise ValueError(f"invalid state {state!r}: cell {cell_xy(values[0])} is a wall or door")
+        self._pair = pair_index(values[0], values[1])
+        self._flags = values[2:].tolist()
+        self._n_done = sum(self._flags)
+        self._state[:] = values
+
+    # -- gymnasium API -------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Sample a start state (or use ``options["state"]``) and return ``(obs, {})``."""
+        super().reset(seed=seed)
+        if options is not None and options.get("state") is not None:
+            self.set_state(options["state"])
+        else:
+            rng = self.np_random
+            cell = int(FREE_CELLS[rng.integers(len(FREE_CELLS))])
+            self.set_state([cell, int(rng.integers(N_ORIENTATIONS))] + [0] * N_TASKS)
+        self.last_action = None
+        return self._state.copy(), {}
+
+    def step(self, action):
+        """Apply one action; returns ``(obs, reward, terminated, truncated=False, {})``."""
+        a = int(action)
+        terminated = False
+        pair = self._pair
+        if a == FORWARD:
+            reward = REWARD_STEP
+            nxt = _FORWARD_LIST[pair]
+            if nxt != pair and self.np_random.random() >= self.slip:
+                self._pair = nxt
+                self._state[0] = nxt >> 2
+        elif a == TURN_LEFT or a == TURN_RIGHT:
+            reward = REWARD_STEP
+            if not _BLOCKED_LIST[pair >> 2] and self.np_random.random() >= self.slip:
+                o = ((pair & 3) + (3 if a == TURN_LEFT else 1)) & 3
+                self._pair = (pair & ~3) | o
+                self._state[1] = o
+        elif FIRST_TASK_ACTION <= a < FIRST_DOOR_ACTION:
+            i = a - FIRST_TASK_ACTION
+            flags = self._flags
+            if pair == _SPOT_LIST[i] and not flags[i] and (i != DELIVER or flags[FETCH]):
+                flags[i] = 1
+                self._state[2 + i] = 1
+                self._n_done += 1
+                reward = REWARD_TASK
+                terminated = self._n_done == N_TASKS
+            else:
+                reward = REWARD_WRONG
+        elif FIRST_DOOR_ACTION <= a < len(ACTION_NAMES):
+            reward = REWARD_STEP
+            nxt = _DOOR_LIST[a - FIRST_DOOR_ACTION][pair]
+            if nxt != pair:
+                self._pair = nxt
+                self._state[0] = nxt >> 2
+        else:
+            raise ValueError(f"invalid action {action!r}: must be in 0..{len(ACTION_NAMES) - 1}")
+        self.last_action = a
+        return self._state.copy(), reward, terminated, False, {}
+
+    def render(self):
+        """The ansi picture of the house (``None`` with a warning when ``render_mode`` is None)."""
+        if self.render_mode is None:
+            gym.logger.warn(
+                "You are calling render method without specifying any render mode. "
+                'You can specify the render_mode at initialization, e.g. HouseholdEnv(render_mode="ansi")'
+            )
+            return None
+        return self._render_text()
+
+    def _render_text(self) -> str:
+        """Text picture: the map with the robot's arrow and the task letters, plus a status line."""
+        out = [list(row) for row in MAP]
+
+        def pos(x: int, y: int) -> tuple[int, int]:
+            return HEIGHT - y, x + 1
+
+        for i, (letter, (x, y), o, _) in enumerate(TASK_SPOTS):
+            dx, dy = _DELTAS[o]
+            r, c = pos(x + dx, y + dy)
+            if self._flags[i]:
+                out[r][c] = utils.colorize(letter.lower(), "green")
+            else:
+                out[r][c] = utils.colorize(letter, "blue", bold=True)
+        x, y = cell_xy(self.cell)
+        r, c = pos(x, y)
+        out[r][c] = utils.colorize(ARROWS[self.orientation], "yellow", highlight=True)
+
+        done = [flag for flag, value in zip(TASK_FLAGS, self._flags) if value]
+        status = (
+            f"robot ({x}, {y}) facing {ORIENTATION_NAMES[self.orientation]} in the "
+            f"{REGION_NAMES[REGION[self.cell]].replace('_', ' ')} | done {len(done)}/{N_TASKS}: "
+            f"{', '.join(done) if done else '-'}"
+        )
+        if self.last_action is not None:
+            status += f" | last action: {ACTION_NAMES[self.last_action]}"
+        with closing(StringIO()) as outfile:
+            outfile.write("\n".join("".join(row) for row in out) + "\n")
+            outfile.write(status + "\n")
+            return outfile.getvalue()
+
+    # -- exact model (factored) ----------------------------------------------------------
+
+    def transition_distribution(self, state: Any, action: int) -> list[tuple[float, tuple[int, ...], float, bool]]:
+        """The exact distribution of one step from ``state`` (independent of the current state).
+
+        :return: ``[(probability, next_state, reward, terminated), ...]`` with distinct next
+            states (tuples of the twelve feature values) and positive probabilities summing to 1
+        """
+        s = tuple(int(v) for v in np.asarray(state, dtype=np.int64).reshape(-1))
+        if len(s) != len(NVEC) or not self.observation_space.contains(np.array(s, dtype=np.int64)):
+            raise ValueError(f"invalid state {state!r}: must lie in {self.observation_space}")
+        a = int(action)
+        if not 0 <= a < len(ACTION_NAMES):
+            raise ValueError(f"invalid action {action!r}: must be in 0..{len(ACTION_NAMES) - 1}")
+        pair = pair_index(s[0], s[1])
+        flags = s[2:]
+        if a in NAVIGATION_ACTIONS:
+            tables = self.navigation_tables()
+            j = NAVIGATION_ACTIONS.index(a)
+            nxt, p = int(tables.next_pair[j, pair]), float(tables.success[j, pair])
+            moved = (nxt >> 2, nxt & 3, *flags)
+            if p >= 1.0:
+                return [(1.0, moved, REWARD_STEP, False)]
+            if p <= 0.0:
+                return [(1.0, s, REWARD_STEP, False)]
+            return [(p, moved, REWARD_STEP, False), (1.0 - p, s, REWARD_STEP, False)]
+        i = a - FIRST_TASK_ACTION
+        if pair == SPOT_PAIRS[i] and flags[i] == 0 and (i != DELIVER or flags[FETCH] == 1):
+            new_flags = list(flags)
+            new_flags[i] = 1
+            return [(1.0, (s[0], s[1], *new_flags), REWARD_TASK, all(new_flags))]
+        return [(1.0, s, REWARD_WRONG, False)]
+
+    def navigation_tables(self) -> NavigationTables:
+        """The :class:`NavigationTables` of this environment's slip probability (cached)."""
+        if self._tables is None:
+            self._tables = navigation_tables(self.slip)
+        return self._tables
+
+    def optimal_value(self, state: Any) -> float:
+        """The exact optimal expected (undiscounted, untruncated) return from ``state``.
+
+        Flags never change while navigating and a failed move leaves the state unchanged, so
+        the optimal policy completes the remaining tasks in some order, walking each leg along a
+        least-expected-cost path (:func:`spot_distances`); the best order, respecting
+        fetch-before-deliver, is found by a DP over flag subsets x current task spot.
+        """
+        s = np.asarray(state, dtype=np.int64).reshape(-1)
+        if s.shape != (len(NVEC),) or not self.observation_space.contains(s) or BLOCKED[s[0]]:
+            raise ValueError(f"invalid state {state!r}")
+        dist, w = self._optimal_tables()
+        mask = int(sum(int(v) << i for i, v in enumerate(s[2:])))
+        if mask == (1 << N_TASKS) - 1:
+            return 0.0
+        pair = pair_index(s[0], s[1])
+        return float(
+            max(REWARD_TASK - dist[t, pair] + w[mask | (1 << t), t] for t in range(N_TASKS) if _eligible(mask, t))
+        )
+
+    def optimal_start_values(self) -> np.ndarray:
+        """``float64[344 * 4]``: :meth:`optimal_value` of every start state (free cell-major,
+        orientation-minor, all flags 0)."""
+        dist, w = self._optimal_tables()
+        pairs = (FREE_CELLS[:, None] * N_ORIENTATIONS + np.arange(N_ORIENTATIONS)[None, :]).reshape(-1)
+        first = [t for t in range(N_TASKS) if _eligible(0, t)]
+        return np.max([REWARD_TASK - dist[t, pairs] + w[1 << t, t] for t in first], axis=0)
+
+    def optimal_mean_return(self) -> float:
+        """The exact optimal expected return from the start distribution.
+
+        The mean of :meth:`optimal_value` over the 1376 equally likely start states (free cell,
+        orientation, no flag set), i.e. ``400 -`` the least expected number of navigation and
+        door steps to do all ten tasks. It ignores the 1000-step cap, which the optimal policy
+        exceeds with negligible probability.
+        """
+        return float(self.optimal_start_values().mean())
+
+    def _optimal_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._values is None or self._dist is None:
+            self._dist = spot_distances(self.slip)
+            self._values = _spot_values(self._dist)
+        return self._dist, self._values
+
+
+def household_dbn() -> dict[str, dict[str, list[str]]]:
+    """The true DBN: for each action name, feature -> the features its next value depends on."""
+    own = {f: [f] for f in FEATURES}
+    dbn = {
+        "forward": {**own, "cell": ["cell", "orientation"]},
+        "turn_left": dict(own),
+        "turn_right": dict(own),
+    }
+    for i, (action, flag) in enumerate(zip(TASK_ACTION_NAMES, TASK_FLAGS)):
+        parents = ["cell", "orientation", flag] + (["mail_fetched"] if i == DELIVER else [])
+        dbn[action] = {**own, flag: parents}
+    for action in DOOR_ACTION_NAMES:
+        dbn[action] = {**own, "cell": ["cell", "orientation"]}
+    return {a: {f: list(p) for f, p in dbn[a].items()} for a in ACTION_NAMES}
+
+
+def household_hierarchy() -> Hierarchy:
+    """The Multi-CSRL hierarchy (paper, Fig. 2): the root selects among the four rooms and the
+    four GoTo(room) tasks; each room selects among its chores; all share the navigate fragment."""
+    from sb3_csrl.hierarchy import Fragment, Hierarchy, Task
+
+    nodes: list[Task | Fragment] = [
+        Fragment("navigate", features=["cell", "orientation"], actions=["forward", "turn_left", "turn_right"])
+    ]
+    for i, (name, action, flag) in enumerate(zip(TASK_NODE_NAMES, TASK_ACTION_NAMES, TASK_FLAGS)):
+        if i == DELIVER:
+            nodes.append(
+                Task(
+                    name,
+                    features=["cell", "orientation", "mail_fetched", flag],
+                    actions=[action],
+                    input={"mail_fetched": 1, flag: 0},
+                    goal={flag: 1},
+                    children=["navigate"],
+                )
+            )
+        else:
+            nodes.append(
+                Task(
+                    name,
+                    features=["cell", "orientation", flag],
+                    actions=[action],
+                    input={flag: 0},
+                    goal={flag: 1},
+                    children=["navigate"],
+                )
+            )
+    for room in ROOMS:
+        tasks = [i for i in range(N_TASKS) if TASK_ROOMS[i] == room]
+        flags = [TASK_FLAGS[i] for i in tasks]
+        nodes.append(
+            Task(
+                room,
+                features=["cell", "orientation", *flags],
+                actions=[],
+                input={"cell": list(ROOM_CELLS[room]), "any": [{f: 0} for f in flags]},
+                goal={f: 1 for f in flags},
+                children=[TASK_NODE_NAMES[i] for i in tasks],
+            )
+        )
+    for room in ROOMS:
+        nodes.append(
+            Task(
+                f"goto_{room}",
+                features=["cell", "orientation"],
+                actions=list(DOOR_ACTION_NAMES),
+                input={"not": {"cell": list(ROOM_CELLS[room])}},
+                goal={"cell": list(ROOM_CELLS[room])},
+                children=["navigate"],
+            )
+        )
+    return Hierarchy(
+        features=FEATURES,
+        actions=ACTION_NAMES,
+        nodes=nodes,
+        root=[*ROOMS, *(f"goto_{room}" for room in ROOMS)],
+        r_max=REWARD_TASK,
+        goal={flag: 1 for flag in TASK_FLAGS},
+    )
+
+
+def make_household(**kwargs: Any) -> gym.Env:
+    """The registered entry point: :class:`HouseholdEnv` wrapped with its CSRL hierarchy."""
+    from sb3_csrl.wrappers import HierarchyWrapper
+
+    return HierarchyWrapper(HouseholdEnv(**kwargs), household_hierarchy())
