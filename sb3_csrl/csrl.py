@@ -65,7 +65,7 @@ class CSRL(BaseAlgorithm):
     :param stuck_patience: steps a running task may go without learning anything before its
         threshold m is raised by one for that task (``None``: never; see
         :meth:`CSRLCore._watch_progress`)
-    :param tol: value-iteration tolerance
+    :param tol: value-iteration tolerance (a change below it is not propagated further)
     :param hierarchy: a :class:`Hierarchy` overriding the one the env carries
     :param stats_window_size: episodes averaged for ``rollout/ep_rew_mean``
     :param tensorboard_log: folder for TensorBoard logs (``None``: no logging)
@@ -92,7 +92,7 @@ class CSRL(BaseAlgorithm):
         smdp_refresh: int = 1000,
         max_smdp_states: int = 5000,
         stuck_patience: int | None = 300,
-        tol: float = 1e-10,
+        tol: float = 1e-6,
         hierarchy: Hierarchy | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,

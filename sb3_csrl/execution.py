@@ -163,8 +163,7 @@ class CSRLCore:
         node = self.nodes.get(name)
         if node is not None:
             return node.is_terminal(state)
-        goal = self.hierarchy.node(name).goal
-        return bool(condition_mask(goal, {f: np.asarray([v]) for f, v in zip(self.hierarchy.feature_names, state)}, 1)[0])
+        return self.selections[name].masks(tuple(int(v) for v in state))[1]
 
     def _select(self, parent: str, state: Sequence[int]) -> str | None:
         if self.selector is not None:
@@ -301,6 +300,7 @@ class CSRLCore:
         self.model.load_state_dict(arrays)
         for name, node in self.nodes.items():
             node.m_local = int(state.get(f"threshold.{name}", th.tensor(node.m_local)))
+            self.model.max_threshold = max(self.model.max_threshold, node.m_local)
             node.rebuild()
             saved = state[f"values.{name}"].numpy()
             if saved.shape != node.values.shape:

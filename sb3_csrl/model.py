@@ -150,8 +150,9 @@ class TransitionCounts(_Rows):
                 slot = j
         # A known row changes its distribution unless it only ever saw this value.
         changed = n + 1 >= self.m and not (n >= self.m and slot == 0 and used == 1)
-        # structural: the row became known or its known support grew (not just re-weighted)
-        self.structural = n + 1 == self.m or (n + 1 > self.m and slot < 0)
+        # structural: the row became known (a fictitious pair is gone); later samples only
+        # re-weight its distribution
+        self.structural = n + 1 == self.m
         if slot < 0:
             if used == counts.shape[0]:
                 for name in ("values", "counts", "probs"):
@@ -224,6 +225,7 @@ class FactoredModel:
     def __init__(self, hierarchy: Hierarchy, m: int) -> None:
         self.hierarchy = hierarchy
         self.m = m
+        self._readers: dict[tuple[int, int], list[NodeModel]] = {}  # factor key -> nodes reading it
         nvec = hierarchy.nvec
         self.transitions: dict[tuple[int, int], TransitionCounts] = {
             key: TransitionCounts(m, hierarchy.domain_size(hierarchy.parent(key[0], key[1])))
@@ -251,6 +253,7 @@ class FactoredModel:
             feats = hierarchy.reward_parent(a)
             self._reward_plan.append(tuple(zip(feats, mixed_radix(nvec, feats).tolist())))
         self.subscribers: list[NodeModel] = []
+        self.max_threshold = m  # the highest per-node threshold (NodeModel.raise_threshold)
         self.version = 0  # bumped whenever a known row changed
         self.structure_version = 0  # bumped when a row became known or its support grew
 
@@ -267,8 +270,12 @@ class FactoredModel:
             if table.add(parent, value):
                 self.version += 1
                 self.structure_version += table.structural
-                for node in self.subscribers:
+                for node in self._readers.get(key, ()):
                     node.factor_changed(key, parent)
+            elif self.max_threshold > self.m and table.total[table.row_of[parent]] <= self.max_threshold:
+                for node in self._readers.get(key, ()):  # a node with a raised threshold may now know it
+                    if node.m_local > self.m:
+                        node.factor_changed(key, parent)
         parent = 0
         for f, stride in self._reward_plan[action]:
             parent += state[f] * stride
@@ -279,6 +286,17 @@ class FactoredModel:
             self.structure_version += rewards.n_known != known_before
             for node in self.subscribers:
                 node.reward_changed(action, parent)
+        elif self.max_threshold > self.m and rewards.total[rewards.row_of[parent]] <= self.max_threshold:
+            for node in self.subscribers:
+                if node.m_local > self.m:
+                    node.reward_changed(action, parent)
+
+    def unsubscribe(self, node: NodeModel) -> None:
+        """Stop forwarding count changes to ``node``."""
+        self.subscribers.remove(node)
+        for readers in self._readers.values():
+            if node in readers:
+                readers.remove(node)
 
     def known_fraction(self) -> float:
         """Fraction of parent-action pairs (the sample-complexity term) that are known."""
@@ -384,6 +402,8 @@ class NodeModel:
         for j, per_comp in enumerate(self.parent_index):
             for key, index in per_comp:
                 self._uses.setdefault(key, []).append((j, index))
+        for key in self._uses:
+            model._readers.setdefault(key, []).append(self)
         model.subscribers.append(self)
 
     # -- indexing ------------------------------------------------------------------------
@@ -527,6 +547,7 @@ class NodeModel:
         nothing left to explore. The pairs seen fewest times become optimistic again.
         """
         self.m_local += 1
+        self.model.max_threshold = max(self.model.max_threshold, self.m_local)
         self.rebuild()
 
     def _solve(self, seeds: np.ndarray) -> None:

@@ -10,9 +10,9 @@ its parent). A failed simulation makes the pair fictitious (``R = R_max``, ``P(s
 worth ``v_max``), so the agent goes and executes that task to explore it.
 
 Outcomes are cached per (state, child) and dropped when the learned model's structure
-changes (a pair became known, or a known distribution gained an outcome) or every
-``refresh`` real steps (stochastic counts move a little at every step). The cache is
-bounded by ``max_cache`` entries.
+changes (a pair became known) or every ``smdp_refresh`` real steps (stochastic counts
+re-weight known distributions at every step). The cache is bounded by ``max_cache``
+entries.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ class TaskSelection:
         self.names = [c.name for c in self.children]
         self.goal = h.goal if parent == "root" else h.node(parent).goal
         self._cache: dict[tuple[tuple[int, ...], int], TaskOutcome] = {}
+        self._masks: dict[tuple[int, ...], tuple[np.ndarray, bool]] = {}  # state -> (applicable, finished)
         self._cache_key: tuple[int, int] | None = None
         self.constructions = 0
         self.simulations = 0
@@ -63,6 +64,17 @@ class TaskSelection:
         if self.goal is None:
             return np.zeros(states.shape[0], dtype=bool)
         return condition_mask(self.goal, self._columns(states), states.shape[0])
+
+    def masks(self, state: tuple[int, ...]) -> tuple[np.ndarray, bool]:
+        """(applicable children, parent goal holds) at one state; the conditions never change,
+        so this is cached (bounded like the simulations)."""
+        hit = self._masks.get(state)
+        if hit is None:
+            if len(self._masks) > self.core.max_cache:
+                self._masks.clear()
+            arr = np.asarray([state], dtype=np.int64)
+            hit = self._masks[state] = (self.applicable(arr)[0], bool(self.finished(arr)[0]))
+        return hit
 
     # -- outcomes (Algorithm 3, with recursion for composite children) -------------------------
 
@@ -106,9 +118,9 @@ class TaskSelection:
         policy: dict[tuple[int, ...], int] = {}
         for n in range(n_sim):
             s, ret, disc, steps, ended = state, 0.0, 1.0, 0, False
-            while not (ended or self.finished(np.asarray([s]))[0]):
+            while not (ended or self.masks(s)[1]):
                 if s not in policy:
-                    if not self.applicable(np.asarray([s]))[0].any():
+                    if not self.masks(s)[0].any():
                         break  # no child can start: the composite task ends here
                     policy.update(self.policy_from(s))
                 i = policy.get(s)
@@ -147,10 +159,10 @@ class TaskSelection:
         queue = deque([state])
         while queue:
             s = queue.popleft()
-            arr = np.asarray([s], dtype=np.int64)
+            applicable, finished = self.masks(s)
             opts: list[tuple[int, TaskOutcome]] = []
-            if not self.finished(arr)[0] and len(index) <= self.core.max_smdp_states:
-                for i in np.flatnonzero(self.applicable(arr)[0]).tolist():
+            if not finished and len(index) <= self.core.max_smdp_states:
+                for i in np.flatnonzero(applicable).tolist():
                     result = self.outcome(s, i)
                     opts.append((i, result))
                     if result.success:
@@ -218,8 +230,7 @@ class TaskSelection:
     def best_child(self, state: tuple[int, ...]) -> int | None:
         """Index of the child to run from ``state``: a unique applicable child directly,
         otherwise the greedy action of the SMDP constructed from ``state``."""
-        mask = self.applicable(np.asarray([state], dtype=np.int64))[0]
-        candidates = np.flatnonzero(mask)
+        candidates = np.flatnonzero(self.masks(state)[0])
         if len(candidates) == 0:
             return None
         if len(candidates) == 1:
@@ -235,7 +246,7 @@ class TaskSelection:
     def choose(self, state: tuple[int, ...]) -> str | None:
         """The child task to run next from the real ``state`` (``None``: none can start)."""
         if self.core.task_selection == "random":
-            candidates = np.flatnonzero(self.applicable(np.asarray([state], dtype=np.int64))[0])
+            candidates = np.flatnonzero(self.masks(state)[0])
             return None if len(candidates) == 0 else self.names[int(self.core.rng.choice(candidates))]
         i = self.best_child(state)
         return None if i is None else self.names[i]

@@ -44,7 +44,7 @@ def test_incremental_planning_matches_a_rebuild(node_name):
         fresh = NodeModel(model, node_name, GAMMA, V_MAX)
         fresh.rebuild()
         assert_same_model(node, fresh)
-        model.subscribers.remove(fresh)
+        model.unsubscribe(fresh)
     assert node.known.any() and not node.known.all()
 
 
@@ -85,4 +85,4 @@ def test_incremental_planning_matches_a_rebuild_with_shared_defaults_and_noise(n
         fresh = NodeModel(model, node_name, GAMMA, V_MAX)
         fresh.rebuild()
         assert_same_model(node, fresh)
-        model.subscribers.remove(fresh)
+        model.unsubscribe(fresh)

@@ -150,7 +150,12 @@ def test_simulation_cache_is_bounded_and_invalidated():
     assert core.model.structure_version == version
     selection.outcome((0, 0, 0, 0), 0)
     assert len(selection._cache) == cached + 1  # the cache survived
-    core.model.observe([0, 0, 0, 0], 0, -1.0, [0, 0, 0, 0], False)  # a new outcome: the structure changed
-    assert core.model.structure_version == version + 1
+    core.model.observe([0, 0, 0, 0], 0, -1.0, [0, 0, 0, 0], False)  # a new outcome only re-weights
+    assert core.model.structure_version == version
+    core.steps += core.smdp_refresh  # ... which the periodic refresh catches
     selection.outcome((0, 0, 0, 0), 0)
     assert len(selection._cache) == 1  # stale simulations were dropped
+    fresh = CSRLCore(pickup_place_hierarchy(), m=1, gamma=GAMMA, r_max=20.0, seed=0)
+    before = fresh.model.structure_version
+    fresh.model.observe([0, 0, 0, 0], 0, -1.0, [north, 0, 0, 0], False)  # pairs became known
+    assert fresh.model.structure_version > before
