@@ -3,8 +3,10 @@
 The root model is the product of every component's factor (Theorem 1 over all
 components), so a simulated step samples each component's next value from its learned
 distribution given its parent values, without ever enumerating the joint state space.
-A simulation fails when a rollout reaches a fictitious state (a parent-action pair below
-the threshold m, or an unknown reward) or exceeds ``num_steps`` steps; otherwise it
+A simulation fails when a rollout reaches a fictitious state *in the task* (a
+parent-action pair of one of the task's components below the threshold m, or an unknown
+reward) or exceeds ``num_steps`` steps; a component outside the task's features whose pair
+is not known yet keeps its value (the task's abstraction says it is irrelevant). Otherwise it
 returns the mean discounted reward and the distribution of terminating states and
 durations, which are the task-selection SMDP's parameters (Algorithm 2).
 
@@ -136,10 +138,12 @@ def simulate_task(packed: PackedRootModel, node: NodeModel, state: np.ndarray, n
     out_return = np.zeros(num_sim, dtype=np.float64)
     out_ended = np.zeros(num_sim, dtype=np.bool_)
     node_feat = np.array(node.features, dtype=np.int64)
+    in_task = np.zeros(len(packed.comp_n), dtype=np.bool_)
+    in_task[[c.index for c in node.components]] = True
     status, n_done = _simulate(
         np.asarray(state, dtype=np.int64), num_sim, num_steps, gamma, seed, learned_termination,
         packed.factor_id, packed.parent_n, packed.parent_feat, packed.parent_stride,
-        packed.comp_n, packed.comp_feat, packed.comp_stride, packed.nvec,
+        packed.comp_n, packed.comp_feat, packed.comp_stride, packed.nvec, in_task,
         packed.index_offset, packed.index, packed.row_offset, packed.known, packed.values, packed.probs,
         packed.reward_n, packed.reward_feat, packed.reward_stride,
         packed.r_index_offset, packed.r_index, packed.r_row_offset, packed.r_known, packed.r_mean, packed.r_done,
@@ -155,7 +159,7 @@ def simulate_task(packed: PackedRootModel, node: NodeModel, state: np.ndarray, n
 @njit(cache=True)
 def _simulate(  # pragma: no cover - compiled
     start, num_sim, num_steps, gamma, seed, learned_termination,
-    factor_id, parent_n, parent_feat, parent_stride, comp_n, comp_feat, comp_stride, nvec,
+    factor_id, parent_n, parent_feat, parent_stride, comp_n, comp_feat, comp_stride, nvec, in_task,
     index_offset, index, row_offset, known, values, probs,
     reward_n, reward_feat, reward_stride, r_index_offset, r_index, r_row_offset, r_known, r_mean, r_done,
     node_feat, node_stride, node_actions, nxt, prob, reward, cont, node_known, node_values, v_max, terminal,
@@ -220,7 +224,9 @@ def _simulate(  # pragma: no cover - compiled
                     pv += s[parent_feat[a, k, i]] * parent_stride[a, k, i]
                 row = index[index_offset[fi] + pv]
                 if row == 0 or not known[row_offset[fi] + row]:
-                    return SIM_FICTITIOUS, 0
+                    if in_task[k]:
+                        return SIM_FICTITIOUS, 0
+                    continue  # a component outside the task, not yet known: it keeps its value
                 r_i = row_offset[fi] + row
                 u = np.random.random()
                 acc = 0.0
