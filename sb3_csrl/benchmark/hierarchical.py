@@ -1,0 +1,133 @@
+"""Benchmarks of hierarchical execution: two objects (Fig. 7) and the household robot (Fig. 8).
+
+``csrl-benchmark-hierarchical two-objects --seeds 10``: CSRL (task selection by simulation)
+against CSRL with random task selection, m=1, 500 episodes each: accumulated reward, the
+mean return of the last 50 episodes, and the greedy policy's exact gap to the optimum on
+200 fixed start states, next to the exact optimal mean return.
+
+``csrl-benchmark-hierarchical household --seeds 10``: Multi-CSRL, m=1, 200 episodes: the
+mean return per episode over the seeds, the episode at which that mean first exceeds
++100, and the wall time of the first 100 episodes, next to the exact optimal mean return.
+
+Seeds run in parallel processes (``--workers``, default: the number of cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, StopTrainingOnMaxEpisodes
+
+
+class EpisodeTimer(BaseCallback):
+    """Wall time at the end of every episode."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.start = time.perf_counter()
+        self.times: list[float] = []
+
+    def _on_step(self) -> bool:
+        if self.locals["dones"][0]:
+            self.times.append(time.perf_counter() - self.start)
+        return True
+
+
+def _train(env_id: str, seed: int, episodes: int, **kwargs):
+    import sb3_csrl  # noqa: F401  (registers the environments in the worker)
+    from sb3_csrl import CSRL
+
+    timer = EpisodeTimer()
+    model = CSRL(env_id, seed=seed, **kwargs)
+    timer.start = time.perf_counter()
+    model.learn(10_000_000, callback=CallbackList([timer, StopTrainingOnMaxEpisodes(episodes)]), log_interval=None)
+    returns = np.asarray(model.env.env_method("get_episode_rewards")[0][:episodes], dtype=np.float64)
+    return model, returns, timer.times
+
+
+def two_objects_run(args: tuple[int, str, int]) -> dict:
+    seed, selection, episodes = args
+    from csrl_envs.pickup_place_n import optimal_return, sample_start_states
+
+    model, returns, times = _train("CSRL/PickupPlace2-v0", seed, episodes, task_selection=selection)
+    # Exact gap of the greedy policy (no learning) on fixed start states.
+    env = gym.make("CSRL/PickupPlace2-v0").unwrapped
+    starts = sample_start_states(2, 200, np.random.default_rng(12345))
+    gaps = []
+    for start in starts:
+        obs, _ = env.reset(seed=seed, options={"state": start.tolist()})
+        model.core.stack.clear()
+        total = 0.0
+        for _ in range(1000):
+            obs, r, term, _, _ = env.step(model.core.act(obs.tolist()))
+            total += r
+            if term:
+                break
+        gaps.append(optimal_return(start[None])[0] - total)
+    return {"seed": seed, "selection": selection, "accumulated": returns.sum(), "last50": returns[-50:].mean(),
+            "gap": float(np.mean(gaps)), "optimal_starts": float(np.mean(np.asarray(gaps) <= 1e-9)), "wall": times[-1]}
+
+
+def household_run(args: tuple[int, int]) -> dict:
+    seed, episodes = args
+    _, returns, times = _train("CSRL/Household-v0", seed, episodes)
+    return {"seed": seed, "returns": returns, "wall100": times[min(99, len(times) - 1)], "wall": times[-1]}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("problem", choices=["two-objects", "household"])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--episodes", type=int, default=None, help="default: 500 (two objects), 200 (household)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    args = parser.parse_args(argv)
+
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        if args.problem == "two-objects":
+            from csrl_envs.pickup_place_n import optimal_mean_return
+
+            episodes = args.episodes or 500
+            optimal, _ = optimal_mean_return(2)
+            jobs = [(s, sel, episodes) for sel in ("simulation", "random") for s in range(args.seeds)]
+            rows = list(pool.map(two_objects_run, jobs))
+            print(f"Two objects (CSRL/PickupPlace2-v0), m=1, {args.seeds} seeds, {episodes} episodes; "
+                  f"exact optimal mean return {optimal:.4f}")
+            print(f"{'task selection':>15} {'accumulated':>12} {'last-50 mean':>13} {'greedy gap':>11} {'optimal starts':>15} {'wall s':>7}")
+            for sel in ("simulation", "random"):
+                r = [x for x in rows if x["selection"] == sel]
+                acc = np.array([x["accumulated"] for x in r])
+                print(f"{sel:>15} {acc.mean():>12.0f} {np.mean([x['last50'] for x in r]):>13.3f} "
+                      f"{np.mean([x['gap'] for x in r]):>11.3f} {np.mean([x['optimal_starts'] for x in r]):>15.1%} "
+                      f"{np.median([x['wall'] for x in r]):>7.1f}")
+            sim = {x["seed"]: x["accumulated"] for x in rows if x["selection"] == "simulation"}
+            rnd = {x["seed"]: x["accumulated"] for x in rows if x["selection"] == "random"}
+            wins = sum(sim[s] > rnd[s] for s in sim)
+            print(f"simulation beats random in accumulated reward on {wins}/{len(sim)} seeds; "
+                  f"greedy gap = mean (optimal - achieved) return over 200 fixed starts, learning off")
+        else:
+            from csrl_envs.household import HouseholdEnv
+
+            episodes = args.episodes or 200
+            rows = list(pool.map(household_run, [(s, episodes) for s in range(args.seeds)]))
+            optimal = HouseholdEnv().optimal_mean_return()
+            mean = np.mean([x["returns"] for x in rows], axis=0)
+            above = np.flatnonzero(mean > 100)
+            print(f"Household (CSRL/Household-v0), Multi-CSRL, m=1, {args.seeds} seeds, {episodes} episodes; "
+                  f"exact optimal mean return {optimal:.2f}")
+            print("mean return per episode (blocks of 10 episodes):")
+            for start in range(0, episodes, 10):
+                print(f"  episodes {start + 1:>3}-{start + 10:<3} " + " ".join(f"{v:7.0f}" for v in mean[start:start + 10]))
+            print(f"first episode whose mean return exceeds +100: {above[0] + 1 if len(above) else 'never'}")
+            print(f"mean return of the last 50 episodes: {mean[-50:].mean():.1f}")
+            walls = [x["wall100"] for x in rows]
+            print(f"wall time for 100 episodes: median {np.median(walls):.1f} s (min {min(walls):.1f}, max {max(walls):.1f}); "
+                  f"{args.workers} runs in parallel on {os.cpu_count()} cores")
+
+
+if __name__ == "__main__":
+    main()

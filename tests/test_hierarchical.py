@@ -1,0 +1,126 @@
+"""Hierarchical execution end to end: task selection, Multi-CSRL, stuck tasks."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+import sb3_csrl  # noqa: F401
+from csrl_envs.pickup_place_n import PickupPlaceNEnv, optimal_return, pickup_place_n_hierarchy, sample_start_states
+from sb3_csrl import CSRL, Hierarchy, HierarchyWrapper, Task
+from sb3_csrl.execution import CSRLCore
+
+
+def greedy_gap(model: CSRL, env_id: str, n_objects: int, starts: int = 50) -> float:
+    """Mean (optimal - achieved) return of the greedy policy, learning off."""
+    env = gym.make(env_id).unwrapped
+    gaps = []
+    for start in sample_start_states(n_objects, starts, np.random.default_rng(7)):
+        obs, _ = env.reset(seed=0, options={"state": start.tolist()})
+        model.core.stack.clear()
+        total = 0.0
+        for _ in range(1000):
+            obs, r, term, _, _ = env.step(model.core.act(obs.tolist()))
+            total += r
+            if term:
+                break
+        gaps.append(optimal_return(start[None])[0] - total)
+    return float(np.mean(gaps))
+
+
+def test_components_outside_the_task_do_not_fail_its_simulation():
+    """Get_1 from a state where object 2 is delivered: object 2's pairs there were never
+    seen, but they are not Get_1's components (Alg. 3: a fictitious state *in the task*)."""
+    hierarchy = pickup_place_n_hierarchy(2)
+    core = CSRLCore(hierarchy, m=1, gamma=0.95, r_max=20.0, seed=0)
+    env = PickupPlaceNEnv(2)
+    # Every Get_1 pair (moves and pickup_1), all experienced with object 2 waiting at landmark 0.
+    for robot in range(100):
+        for obj in range(8):
+            for status in range(2):
+                for a in range(5):
+                    state = [robot, obj, status, 3, 0, 0, 1]
+                    env.reset(options={"state": state})
+                    nxt, r, term, _, _ = env.step(a)
+                    core.model.observe(state, a, r, nxt.tolist(), term)
+    selection = core.selections["root"]
+    known = selection.outcome((23, 5, 0, 2, 0, 0, 1), 0)
+    assert known.success
+    delivered = selection.outcome((23, 5, 0, 2, 0, 2, 1), 0)  # object 2 delivered: unseen rows
+    assert delivered.success
+    np.testing.assert_array_equal(delivered.states[0][4:], [0, 2, 1])  # object 2 kept its values
+
+
+def test_household_builds_multi_csrl_from_its_hierarchy():
+    model = CSRL("CSRL/Household-v0")
+    assert set(model.core.selections) == {"root", "living_room", "kitchen", "bedroom", "yard"}
+    assert len(model.core.nodes) == 14  # ten chores and four GoTo(room) tasks
+    assert len(model.core.selections["root"].children) == 8
+
+
+class SlipOnce(gym.Env):
+    """A corridor 0..4; `right` fails the first time it is taken in cell 2, then works."""
+
+    observation_space = spaces.MultiDiscrete([5, 2])
+    action_space = spaces.Discrete(3)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.done = 0, 0
+        if not hasattr(self, "slipped"):
+            self.slipped = False
+        return np.array([self.x, self.done]), {}
+
+    def step(self, action):
+        reward = -1.0
+        if action == 1 and self.x < 4:
+            if self.x == 2 and not self.slipped:
+                self.slipped = True
+            else:
+                self.x += 1
+        elif action == 0 and self.x > 0:
+            self.x -= 1
+        elif action == 2:
+            reward = 10.0 if self.x == 4 else -1.0
+            self.done = int(self.x == 4)
+        return np.array([self.x, self.done]), reward, bool(self.done), False, {}
+
+
+def test_a_stuck_task_raises_its_threshold_and_recovers():
+    hierarchy = Hierarchy(
+        features={"x": 5, "done": 2},
+        actions=["left", "right", "finish"],
+        nodes=[Task("go", ["x", "done"], ["left", "right", "finish"], input={"done": 0}, goal={"done": 1})],
+        root=["go"],
+        r_max=10.0,
+        goal={"done": 1},
+    )
+    env = gym.wrappers.TimeLimit(HierarchyWrapper(SlipOnce(), hierarchy), 400)
+    stuck = CSRL(env, seed=0, stuck_patience=None).learn(400)
+    assert stuck.env.env_method("get_episode_rewards")[0] == [] or max(stuck.env.env_method("get_episode_rewards")[0]) < 0
+    env = gym.wrappers.TimeLimit(HierarchyWrapper(SlipOnce(), hierarchy), 400)
+    model = CSRL(env, seed=0, stuck_patience=20).learn(400)
+    assert model.core.threshold_raises >= 1
+    assert max(model.env.env_method("get_episode_rewards")[0]) > 0  # it reached the goal
+
+
+@pytest.mark.slow
+def test_two_objects_are_solved_near_optimally():
+    model = CSRL("CSRL/PickupPlace2-v0", seed=0).learn(40_000)
+    assert greedy_gap(model, "CSRL/PickupPlace2-v0", 2) < 0.5
+
+
+@pytest.mark.slow
+def test_multi_csrl_completes_all_ten_household_tasks():
+    model = CSRL("CSRL/Household-v0", seed=0).learn(60_000)
+    env = gym.make("CSRL/Household-v0")
+    completed = 0
+    for episode in range(5):
+        obs, _ = env.reset(seed=100 + episode)
+        model.core.stack.clear()
+        for _ in range(1000):
+            obs, r, term, trunc, _ = env.step(model.core.act(obs.tolist()))
+            if term or trunc:
+                break
+        completed += bool(term and obs[2:].all())
+    assert completed == 5
