@@ -533,3 +533,34 @@ def test_condition_mask_callable_broadcasts_scalar():
     np.testing.assert_array_equal(out, np.ones(6, dtype=bool))
     out[0] = False  # a writable copy, not a broadcast view
     np.testing.assert_array_equal(condition_mask(lambda c: c["a"] > 1, COLS, 6), [0, 0, 1, 1, 0, 0])
+
+
+def test_merge_fragments_shares_experience_between_same_shaped_tasks():
+    """MAXQ-style Navigate(t) tasks (same features and actions, different goals) become one
+    fragment; experience from one task makes the other's pairs known."""
+    from sb3_csrl.model import FactoredModel, NodeModel
+
+    h = Hierarchy(
+        features={"x": 5, "done": 2},
+        actions=["left", "right"],
+        nodes=[
+            Task("to_0", ["x"], ["left", "right"], goal={"x": 0}),
+            Task("to_4", ["x"], ["left", "right"], goal={"x": 4}),
+            Task("finish", ["x", "done"], [], goal={"done": 1}, children=["to_0", "to_4"]),
+        ],
+        root=["finish"],
+    )
+    merged = h.merge_fragments()
+    fragment = merged.node("shared_to_0")
+    assert isinstance(fragment, Fragment) and list(fragment.actions) == ["left", "right"]
+    assert list(merged.node("to_4").children) == ["shared_to_0"] and list(merged.node("to_4").actions) == []
+    assert merged.effective_actions("to_4") == h.effective_actions("to_4")
+    assert [c.features for c in merged.components] == [c.features for c in h.components]
+    assert all(merged.parent(k, a) == h.parent(k, a) for k in range(len(h.components)) for a in range(2))
+    model = FactoredModel(merged, m=1)
+    to_0, to_4 = NodeModel(model, "to_0", 0.9, 10.0), NodeModel(model, "to_4", 0.9, 10.0)
+    for x in range(1, 5):  # experience gathered while running to_0 only
+        model.observe([x, 0], 0, -1.0, [x - 1, 0], False)
+    to_0.plan()
+    to_4.plan()
+    np.testing.assert_array_equal(to_4.known[1:, 0], True)  # to_4 knows every `left` it never took
