@@ -87,7 +87,7 @@ class CSRL(BaseAlgorithm):
         r_max: float | None = None,
         planning: str = "hierarchical",
         task_selection: str = "simulation",
-        num_sim: int = 20,
+        num_sim: int = 10,
         num_steps: int = 1000,
         smdp_refresh: int = 1000,
         max_smdp_states: int = 5000,

@@ -97,7 +97,7 @@ class CSRLCore:
         planning: str = "hierarchical",
         tol: float = 1e-10,
         task_selection: str = "simulation",
-        num_sim: int = 20,
+        num_sim: int = 10,
         num_steps: int = 1000,
         smdp_refresh: int = 1000,
         max_smdp_states: int = 5000,

@@ -122,11 +122,15 @@ class TransitionCounts(_Rows):
     """``n(P_{k,a}, a)`` and the next-value counts of one component for one action.
 
     The planner reads ``values[row]`` (next values seen) with ``probs[row]`` (their
-    empirical probabilities, zero until the row is known, Algorithm 1 lines 12-15).
+    empirical probabilities, zero until the row is known, Algorithm 1 lines 12-15; in a
+    stochastic domain re-published once they moved by ``replan_delta``).
     """
 
     _arrays = ("values", "counts", "probs")
-    _counts = ("values", "counts")
+    _counts = ("values", "counts", "probs")  # probs: the published distributions, saved as they are
+    replan_delta = 0.01
+    """A known row's published distribution (the one planners read) is updated when the
+    empirical one has moved more than this in L1 since; each such update re-plans."""
 
     def __init__(self, m: int, domain: int) -> None:
         super().__init__(m, domain)
@@ -148,8 +152,7 @@ class TransitionCounts(_Rows):
             used += 1
             if values[j] == value:
                 slot = j
-        # A known row changes its distribution unless it only ever saw this value.
-        changed = n + 1 >= self.m and not (n >= self.m and slot == 0 and used == 1)
+        deterministic_so_far = slot == 0 and used == 1
         # structural: the row became known (a fictitious pair is gone); later samples only
         # re-weight its distribution
         self.structural = n + 1 == self.m
@@ -162,18 +165,23 @@ class TransitionCounts(_Rows):
             self.values[row, slot] = value
         self.counts[row, slot] += 1
         self.total[row] = n + 1
-        if changed:
-            if not self.known[row]:
-                self.known[row] = True
-                self.n_known += 1
-            self.probs[row, :used] = self.counts[row, :used] / (n + 1)
+        if n + 1 < self.m:
+            return False
+        new = self.counts[row, :used] / (n + 1)
+        if not self.known[row]:
+            self.known[row] = True
+            self.n_known += 1
+        elif deterministic_so_far or np.abs(new - self.probs[row, :used]).sum() <= self.replan_delta:
+            return False  # the published distribution stands (within replan_delta in L1)
+        self.probs[row, :used] = new
+        changed = True
         return changed
 
     def _refresh_all(self) -> None:
         self.known[:] = self.total >= self.m
         self.known[0] = False
         self.n_known = int(self.known.sum())
-        self.probs = np.where(self.known[:, None], self.counts / np.maximum(self.total, 1)[:, None], 0.0)
+        self.probs = np.where(self.known[:, None], self.probs, 0.0)
 
 
 class RewardCounts(_Rows):

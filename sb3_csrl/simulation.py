@@ -127,6 +127,20 @@ class TaskOutcome:
     def mean_return(self) -> float:
         return float(self.returns.mean()) if self.success else float("nan")
 
+    def backup_terms(self, gamma: float) -> tuple[float, list[tuple[int, ...]], np.ndarray]:
+        """Mean return, and the distinct non-final next states with their weights
+        ``sum over rollouts ending there of gamma ** duration / n`` (computed once)."""
+        cached = getattr(self, "_terms", None)
+        if cached is None or cached[0] != gamma:
+            keep = ~self.ended
+            weights: dict[tuple[int, ...], float] = {}
+            w = gamma ** self.durations[keep].astype(np.float64) / len(self.returns)
+            for state, weight in zip(map(tuple, self.states[keep].tolist()), w.tolist()):
+                weights[state] = weights.get(state, 0.0) + weight
+            cached = (gamma, float(self.returns.mean()), list(weights), np.fromiter(weights.values(), dtype=np.float64, count=len(weights)))
+            self._terms = cached
+        return cached[1], cached[2], cached[3]
+
 
 def simulate_task(packed: PackedRootModel, node: NodeModel, state: np.ndarray, num_sim: int, num_steps: int, gamma: float, seed: int, learned_termination: bool) -> TaskOutcome:
     """Algorithm 3 for one state and one (leaf) task; the node must be planned."""

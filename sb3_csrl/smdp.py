@@ -186,13 +186,11 @@ class TaskSelection:
                 if not result.success:
                     row_const.append(core.v_max)
                     continue
-                w = 1.0 / len(result.returns)
-                row_const.append(float(result.returns.mean()))
-                for s2, dur, ended in zip(map(tuple, result.states.tolist()), result.durations.tolist(), result.ended.tolist()):
-                    if not ended:
-                        edge_row.append(r)
-                        edge_target.append(index[s2])
-                        edge_weight.append(w * core.gamma**dur)
+                mean, targets, weights = result.backup_terms(core.gamma)
+                row_const.append(mean)
+                edge_row.extend([r] * len(targets))
+                edge_target.extend(index[t] for t in targets)
+                edge_weight.extend(weights.tolist())
         values = np.zeros(n)
         if not row_state:
             return values

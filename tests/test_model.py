@@ -162,7 +162,7 @@ def test_transition_counts_state_dict_round_trip(index_mode):
     for parent in rng.integers(0, domain, size=400).tolist():
         t.add(parent, int(rng.integers(0, 1 + parent % 4)))
     state = t.state_dict()
-    assert set(state) == {"parents", "total", "values", "counts"}
+    assert set(state) == {"parents", "total", "values", "counts", "probs"}
     u = TransitionCounts(m, domain)
     check_mode(u, index_mode)
     u.load_state_dict(state)
@@ -530,7 +530,8 @@ def test_theorem1_deterministic_exact(shared_default, m):
 
 
 @pytest.mark.parametrize("shared_default", [False, True])
-def test_theorem1_stochastic(shared_default):
+def test_theorem1_stochastic(shared_default, monkeypatch):
+    monkeypatch.setattr(TransitionCounts, "replan_delta", 0.0)  # publish every change: exact
     h = make_hierarchy(shared_default)
     mdp = TrueMDP(h, seed=5 + shared_default, stochastic=True)
     m = 5
