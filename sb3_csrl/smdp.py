@@ -9,10 +9,9 @@ children, so the construction is recursive (Multi-CSRL: a CSRL instance is one a
 its parent). A failed simulation makes the pair fictitious (``R = R_max``, ``P(s|s) = 1``:
 worth ``v_max``), so the agent goes and executes that task to explore it.
 
-Outcomes are cached per (state, child) and dropped when the learned model's structure
-changes (a pair became known) or every ``smdp_refresh`` real steps (stochastic counts
-re-weight known distributions at every step). The cache is bounded by ``max_cache``
-entries.
+Outcomes are cached per (state, child): failed ones are redone when a pair becomes known,
+all of them every ``smdp_refresh`` real steps (stochastic counts re-weight known
+distributions at every step); the cache is bounded by ``max_cache`` entries.
 """
 
 from __future__ import annotations
@@ -45,7 +44,8 @@ class TaskSelection:
         self.goal = h.goal if parent == "root" else h.node(parent).goal
         self._cache: dict[tuple[tuple[int, ...], int], TaskOutcome] = {}
         self._masks: dict[tuple[int, ...], tuple[np.ndarray, bool]] = {}  # state -> (applicable, finished)
-        self._cache_key: tuple[int, int] | None = None
+        self._epoch: tuple[int, int] | None = None
+        self._structure = -1
         self.constructions = 0
         self.simulations = 0
 
@@ -79,10 +79,23 @@ class TaskSelection:
     # -- outcomes (Algorithm 3, with recursion for composite children) -------------------------
 
     def _check_cache(self) -> None:
-        key = (self.core.model.structure_version, self.core.steps // self.core.smdp_refresh)
-        if key != self._cache_key or len(self._cache) > self.core.max_cache:
+        """Drop what a model change can affect (Algorithm 2's parameters are re-simulated).
+
+        A pair becoming known can only turn an optimistic value into a real one, so a
+        simulation that succeeded (its path used known pairs only, and no optimistic detour
+        was preferred on it) stays valid; only failed simulations are redone. Everything is
+        redone every ``smdp_refresh`` steps (stochastic counts re-weight distributions) and
+        when a task's threshold was raised.
+        """
+        core = self.core
+        epoch = (core.steps // core.smdp_refresh, core.threshold_raises)
+        if epoch != self._epoch or len(self._cache) > core.max_cache:
             self._cache.clear()
-            self._cache_key = key
+            self._epoch = epoch
+            self._structure = core.model.structure_version
+        elif core.model.structure_version != self._structure:
+            self._cache = {key: out for key, out in self._cache.items() if out.success}
+            self._structure = core.model.structure_version
 
     def outcome(self, state: tuple[int, ...], i: int) -> TaskOutcome:
         """Simulated outcome of running child ``i`` from ``state`` (cached)."""
