@@ -90,7 +90,7 @@ class CSRL(BaseAlgorithm):
         num_sim: int = 10,
         num_steps: int = 1000,
         smdp_refresh: int = 1000,
-        max_smdp_states: int = 5000,
+        max_smdp_states: int = 500,
         stuck_patience: int | None = 300,
         tol: float = 1e-6,
         hierarchy: Hierarchy | None = None,

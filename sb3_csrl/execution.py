@@ -100,7 +100,7 @@ class CSRLCore:
         num_sim: int = 10,
         num_steps: int = 1000,
         smdp_refresh: int = 1000,
-        max_smdp_states: int = 5000,
+        max_smdp_states: int = 500,
         max_cache: int = 200_000,
         stuck_patience: int | None = 300,
         seed: int | None = None,

@@ -9,6 +9,10 @@ mean return of the last 50 episodes, and the greedy policy's exact gap to the op
 mean return per episode over the seeds, the episode at which that mean first exceeds
 +100, and the wall time of the first 100 episodes, next to the exact optimal mean return.
 
+``csrl-benchmark-hierarchical eight-objects``: one run with eight objects until the mean
+return of the last 50 episodes is within 5% of the optimal mean return (Monte Carlo
+estimate, 10,000 layouts): the episodes, steps and wall time it took and the peak memory.
+
 Seeds run in parallel processes (``--workers``, default: the number of cores).
 """
 
@@ -79,14 +83,55 @@ def household_run(args: tuple[int, int]) -> dict:
     return {"seed": seed, "returns": returns, "wall100": times[min(99, len(times) - 1)], "wall": times[-1]}
 
 
+class ConvergenceStop(BaseCallback):
+    """Stop when the mean return of the last ``window`` episodes reaches ``target``."""
+
+    def __init__(self, target: float, window: int = 50) -> None:
+        super().__init__()
+        self.target, self.window = target, window
+        self.returns: list[float] = []
+
+    def _on_step(self) -> bool:
+        if self.locals["dones"][0]:
+            self.returns.append(float(self.locals["info"]["episode"]["r"]))
+            if len(self.returns) >= self.window and np.mean(self.returns[-self.window:]) >= self.target:
+                return False
+        return True
+
+
+def eight_objects(max_episodes: int) -> None:
+    import resource
+
+    import sb3_csrl  # noqa: F401
+    from csrl_envs.pickup_place_n import optimal_mean_return
+    from sb3_csrl import CSRL
+
+    optimal, stderr = optimal_mean_return(8, n_samples=10_000)
+    target = optimal - 0.05 * abs(optimal)
+    stop = ConvergenceStop(target)
+    start = time.perf_counter()
+    model = CSRL(gym.make("CSRL/PickupPlaceN-v0", n_objects=8), seed=0)
+    model.learn(100_000_000, callback=CallbackList([stop, StopTrainingOnMaxEpisodes(max_episodes)]), log_interval=None)
+    wall = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    reached = len(stop.returns) >= stop.window and np.mean(stop.returns[-stop.window:]) >= target
+    print(f"Eight objects (CSRL/PickupPlaceN-v0, n_objects=8), m=1, seed 0: optimal mean return {optimal:.2f} +/- {stderr:.2f}")
+    print(f"{'converged' if reached else 'NOT converged'}: mean of the last 50 episodes {np.mean(stop.returns[-50:]):.2f} "
+          f"(target {target:.2f}) after {len(stop.returns)} episodes, {model.num_timesteps} steps, {wall:.0f} s; "
+          f"peak memory {peak:.0f} MB; {model.core.stats()['simulations']:.0f} simulations")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("problem", choices=["two-objects", "household"])
+    parser.add_argument("problem", choices=["two-objects", "household", "eight-objects"])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--episodes", type=int, default=None, help="default: 500 (two objects), 200 (household)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     args = parser.parse_args(argv)
 
+    if args.problem == "eight-objects":
+        eight_objects(args.episodes or 3000)
+        return
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         if args.problem == "two-objects":
             from csrl_envs.pickup_place_n import optimal_mean_return
