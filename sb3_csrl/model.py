@@ -165,17 +165,16 @@ class TransitionCounts(_Rows):
             self.values[row, slot] = value
         self.counts[row, slot] += 1
         self.total[row] = n + 1
-        if n + 1 < self.m:
-            return False
+        if n + 1 < self.m or (deterministic_so_far and n >= self.m):
+            return False  # still unknown, or a known row that only ever saw this value
         new = self.counts[row, :used] / (n + 1)
         if not self.known[row]:
             self.known[row] = True
             self.n_known += 1
-        elif deterministic_so_far or np.abs(new - self.probs[row, :used]).sum() <= self.replan_delta:
+        elif np.abs(new - self.probs[row, :used]).sum() <= self.replan_delta:
             return False  # the published distribution stands (within replan_delta in L1)
         self.probs[row, :used] = new
-        changed = True
-        return changed
+        return True
 
     def _refresh_all(self) -> None:
         self.known[:] = self.total >= self.m
