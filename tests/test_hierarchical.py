@@ -6,26 +6,10 @@ import pytest
 from gymnasium import spaces
 
 import sb3_csrl  # noqa: F401
-from csrl_envs.pickup_place_n import PickupPlaceNEnv, optimal_return, pickup_place_n_hierarchy, sample_start_states
+from csrl_envs.pickup_place_n import PickupPlaceNEnv, pickup_place_n_hierarchy, sample_start_states
+from sb3_csrl.benchmark.hierarchical import greedy_gaps
 from sb3_csrl import CSRL, Hierarchy, HierarchyWrapper, Task
 from sb3_csrl.execution import CSRLCore
-
-
-def greedy_gap(model: CSRL, env_id: str, n_objects: int, starts: int = 50) -> float:
-    """Mean (optimal - achieved) return of the greedy policy, learning off."""
-    env = gym.make(env_id).unwrapped
-    gaps = []
-    for start in sample_start_states(n_objects, starts, np.random.default_rng(7)):
-        obs, _ = env.reset(seed=0, options={"state": start.tolist()})
-        model.core.stack.clear()
-        total = 0.0
-        for _ in range(1000):
-            obs, r, term, _, _ = env.step(model.core.act(obs.tolist()))
-            total += r
-            if term:
-                break
-        gaps.append(optimal_return(start[None])[0] - total)
-    return float(np.mean(gaps))
 
 
 def test_components_outside_the_task_do_not_fail_its_simulation():
@@ -106,8 +90,9 @@ def test_a_stuck_task_raises_its_threshold_and_recovers():
 
 @pytest.mark.slow
 def test_two_objects_are_solved_near_optimally():
-    model = CSRL("CSRL/PickupPlace2-v0", seed=0).learn(40_000)
-    assert greedy_gap(model, "CSRL/PickupPlace2-v0", 2) < 0.5
+    model = CSRL("CSRL/PickupPlace2-v0", seed=0, gamma=0.999).learn(40_000)
+    gaps = greedy_gaps(model, sample_start_states(2, 50, np.random.default_rng(7)))
+    assert gaps.mean() < 0.2
 
 
 @pytest.mark.slow

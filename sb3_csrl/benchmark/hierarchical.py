@@ -1,7 +1,7 @@
 """Benchmarks of hierarchical execution: two objects (Fig. 7) and the household robot (Fig. 8).
 
 ``csrl-benchmark-hierarchical two-objects --seeds 10``: CSRL (task selection by simulation)
-against CSRL with random task selection, m=1, 500 episodes each: accumulated reward, the
+against CSRL with random task selection, m=1, gamma=0.999, 500 episodes each: accumulated reward, the
 mean return of the last 50 episodes, and the greedy policy's exact gap to the optimum on
 200 fixed start states, next to the exact optimal mean return.
 
@@ -54,25 +54,34 @@ def _train(env_id: str, seed: int, episodes: int, **kwargs):
     return model, returns, timer.times
 
 
-def two_objects_run(args: tuple[int, str, int]) -> dict:
-    seed, selection, episodes = args
-    from csrl_envs.pickup_place_n import optimal_return, sample_start_states
+def greedy_gaps(model, starts: np.ndarray, horizon: int = 1000) -> np.ndarray:
+    """Optimal minus achieved return of the model's policy from each start state of a
+    multi-object pickup and place, learning off (``model.env``'s problem)."""
+    from csrl_envs.pickup_place_n import PickupPlaceNEnv, optimal_return
 
-    model, returns, times = _train("CSRL/PickupPlace2-v0", seed, episodes, task_selection=selection)
-    # Exact gap of the greedy policy (no learning) on fixed start states.
-    env = gym.make("CSRL/PickupPlace2-v0").unwrapped
-    starts = sample_start_states(2, 200, np.random.default_rng(12345))
-    gaps = []
-    for start in starts:
-        obs, _ = env.reset(seed=seed, options={"state": start.tolist()})
+    env = PickupPlaceNEnv(n_objects=(starts.shape[1] - 1) // 3)
+    gaps = np.empty(len(starts))
+    for k, start in enumerate(starts):
+        obs, _ = env.reset(seed=0, options={"state": start.tolist()})
         model.core.stack.clear()
         total = 0.0
-        for _ in range(1000):
+        for _ in range(horizon):
             obs, r, term, _, _ = env.step(model.core.act(obs.tolist()))
             total += r
             if term:
                 break
-        gaps.append(optimal_return(start[None])[0] - total)
+        gaps[k] = optimal_return(start[None])[0] - total
+    return gaps
+
+
+def two_objects_run(args: tuple[int, str, int]) -> dict:
+    seed, selection, episodes = args
+    from csrl_envs.pickup_place_n import sample_start_states
+
+    # gamma = 0.999: the benchmark scores undiscounted returns, and with gamma = 0.99 the
+    # SMDP's discounting prefers an early delivery over the shortest tour on some starts.
+    model, returns, times = _train("CSRL/PickupPlace2-v0", seed, episodes, task_selection=selection, gamma=0.999)
+    gaps = greedy_gaps(model, sample_start_states(2, 200, np.random.default_rng(12345)))
     return {"seed": seed, "selection": selection, "accumulated": returns.sum(), "last50": returns[-50:].mean(),
             "gap": float(np.mean(gaps)), "optimal_starts": float(np.mean(np.asarray(gaps) <= 1e-9)), "wall": times[-1]}
 
@@ -140,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
             optimal, _ = optimal_mean_return(2)
             jobs = [(s, sel, episodes) for sel in ("simulation", "random") for s in range(args.seeds)]
             rows = list(pool.map(two_objects_run, jobs))
-            print(f"Two objects (CSRL/PickupPlace2-v0), m=1, {args.seeds} seeds, {episodes} episodes; "
+            print(f"Two objects (CSRL/PickupPlace2-v0), m=1, gamma=0.999, {args.seeds} seeds, {episodes} episodes; "
                   f"exact optimal mean return {optimal:.4f}")
             print(f"{'task selection':>15} {'accumulated':>12} {'last-50 mean':>13} {'greedy gap':>11} {'optimal starts':>15} {'wall s':>7}")
             for sel in ("simulation", "random"):
