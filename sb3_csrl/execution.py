@@ -3,11 +3,11 @@
 Algorithm 1, lines 18-24: when no task is running or the current task reached its goal, a
 new task is selected; the selected task's model is (re)solved and its greedy policy acts.
 
-Task selection here is by input sets (:class:`InputSetSelection`): the root's tasks whose
-input set holds and whose goal does not. This is exact for hierarchies where the input
-sets determine the next task (pickup and place: Get while the object is not held, then
-Put). The task-selection SMDP built by simulation (Algorithms 2 and 3) plugs in as another
-selector with the same ``select``/``select_many`` interface.
+The running tasks form a stack from a root child down to a leaf task (a task without
+child tasks, planned by its :class:`NodeModel`). A parent (the root or a composite task)
+selects its next child with its task-selection SMDP (:class:`sb3_csrl.smdp.TaskSelection`,
+Algorithms 2 and 3), uniformly at random (a baseline), or by input sets
+(:class:`InputSetSelection`: the one child whose input set holds and whose goal does not).
 """
 
 from __future__ import annotations
