@@ -28,6 +28,10 @@ if TYPE_CHECKING:
     from sb3_csrl.execution import CSRLCore
 
 
+VISIT_FACTOR = 20
+"""A construction visits at most this many times ``max_smdp_states`` states."""
+
+
 class TaskSelection:
     """The task-selection SMDP of one parent node.
 
@@ -44,6 +48,7 @@ class TaskSelection:
         self.goal = h.goal if parent == "root" else h.node(parent).goal
         self._cache: dict[tuple[tuple[int, ...], int], TaskOutcome] = {}
         self._masks: dict[tuple[int, ...], tuple[np.ndarray, bool]] = {}  # state -> (applicable, finished)
+        self._values: dict[tuple[int, ...], float] = {}  # the SMDP's values, kept across calls
         self._epoch: tuple[int, int] | None = None
         self._structure = -1
         self.constructions = 0
@@ -91,6 +96,7 @@ class TaskSelection:
         epoch = (core.steps // core.smdp_refresh, core.threshold_raises)
         if epoch != self._epoch or len(self._cache) > core.max_cache:
             self._cache.clear()
+            self._values.clear()
             self._epoch = epoch
             self._structure = core.model.structure_version
         elif core.model.structure_version != self._structure:
@@ -164,25 +170,40 @@ class TaskSelection:
     def construct(self, state: tuple[int, ...]) -> tuple[dict[tuple[int, ...], int], list]:
         """Breadth-first over the states the children's outcomes reach (Algorithm 2).
 
-        Returns the state index and, per state, the list of (child, outcome) pairs.
+        A state whose outcomes are all cached costs no simulation ("if s is new": the SMDP
+        persists across calls); at most ``max_smdp_states`` states are newly simulated per
+        call and ``VISIT_FACTOR`` times as many visited. States left unexpanded form the
+        frontier, valued by what an earlier solution found for them (0 if none).
+        Returns the state index and, per state, the list of (child, outcome) pairs (empty
+        at the frontier and where the SMDP ends).
         """
         self.constructions += 1
+        self._check_cache()
+        core = self.core
         index: dict[tuple[int, ...], int] = {state: 0}
         options: list[list[tuple[int, TaskOutcome]]] = []
+        self._frontier: list[int] = []
         queue = deque([state])
+        new_states = 0
         while queue:
             s = queue.popleft()
             applicable, finished = self.masks(s)
+            children = np.flatnonzero(applicable).tolist()
             opts: list[tuple[int, TaskOutcome]] = []
-            if not finished and len(index) <= self.core.max_smdp_states:
-                for i in np.flatnonzero(applicable).tolist():
-                    result = self.outcome(s, i)
-                    opts.append((i, result))
-                    if result.success:
-                        for s2, ended in zip(map(tuple, result.states.tolist()), result.ended.tolist()):
-                            if not ended and s2 not in index:
-                                index[s2] = len(index)
-                                queue.append(s2)
+            if not finished and children:
+                known = all((s, i) in self._cache for i in children)
+                if len(index) > VISIT_FACTOR * core.max_smdp_states or (not known and new_states >= core.max_smdp_states):
+                    self._frontier.append(len(options))
+                else:
+                    new_states += not known
+                    for i in children:
+                        result = self.outcome(s, i)
+                        opts.append((i, result))
+                        if result.success:
+                            for s2, ended in zip(map(tuple, result.states.tolist()), result.ended.tolist()):
+                                if not ended and s2 not in index:
+                                    index[s2] = len(index)
+                                    queue.append(s2)
             options.append(opts)
         return index, options
 
@@ -204,7 +225,15 @@ class TaskSelection:
                 edge_row.extend([r] * len(targets))
                 edge_target.extend(index[t] for t in targets)
                 edge_weight.extend(weights.tolist())
+        order = list(index)
+        fixed = np.zeros(n, dtype=bool)  # frontier states keep the value an earlier solution gave them
         values = np.zeros(n)
+        for f in getattr(self, "_frontier", []):
+            fixed[f] = True
+            values[f] = self._values.get(order[f], 0.0)
+        for k, st in enumerate(order):
+            if not fixed[k] and st in self._values:
+                values[k] = self._values[st]  # warm start
         if not row_state:
             return values
         row_state = np.asarray(row_state)
@@ -217,11 +246,17 @@ class TaskSelection:
             new = np.full(n, -np.inf)
             np.maximum.at(new, row_state, q)
             new[~np.isfinite(new)] = 0.0  # no applicable child: the SMDP ends there
+            new[fixed] = values[fixed]
             if np.max(np.abs(new - values)) < core.tol:
                 values = new
                 break
             values = new
         self._q = (row_state, q)
+        if len(self._values) > self.core.max_cache:
+            self._values.clear()
+        for k, st in enumerate(order):
+            if not fixed[k]:
+                self._values[st] = float(values[k])
         return values
 
     def policy_from(self, state: tuple[int, ...]) -> dict[tuple[int, ...], int]:
