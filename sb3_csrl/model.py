@@ -262,7 +262,8 @@ class FactoredModel:
         self.subscribers: list[NodeModel] = []
         self.max_threshold = m  # the highest per-node threshold (NodeModel.raise_threshold)
         self.version = 0  # bumped whenever a known row changed
-        self.structure_version = 0  # bumped when a row became known or its support grew
+        self.structure_version = 0  # bumped when a row became known
+        self.reweights = 0  # bumped when a known row's published distribution moved
 
     def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool) -> None:
         """Count one real transition (Algorithm 1, lines 25-28)."""
@@ -277,6 +278,7 @@ class FactoredModel:
             if table.add(parent, value):
                 self.version += 1
                 self.structure_version += table.structural
+                self.reweights += not table.structural
                 for node in self._readers.get(key, ()):
                     node.factor_changed(key, parent)
             elif self.max_threshold > self.m and table.total[table.row_of[parent]] <= self.max_threshold:

@@ -49,8 +49,7 @@ class TaskSelection:
         self._cache: dict[tuple[tuple[int, ...], int], TaskOutcome] = {}
         self._masks: dict[tuple[int, ...], tuple[np.ndarray, bool]] = {}  # state -> (applicable, finished)
         self._values: dict[tuple[int, ...], float] = {}  # the SMDP's values, kept across calls
-        self._epoch: tuple[int, int] | None = None
-        self._structure = -1
+        self._period, self._reweights, self._raises, self._structure = -1, -1, 0, -1
         self.constructions = 0
         self.simulations = 0
 
@@ -89,15 +88,16 @@ class TaskSelection:
         A pair becoming known can only turn an optimistic value into a real one, so a
         simulation that succeeded (its path used known pairs only, and no optimistic detour
         was preferred on it) stays valid; only failed simulations are redone. Everything is
-        redone every ``smdp_refresh`` steps (stochastic counts re-weight distributions) and
-        when a task's threshold was raised.
+        redone every ``smdp_refresh`` steps if known distributions were re-weighted since
+        (stochastic domains) and when a task's threshold was raised.
         """
         core = self.core
-        epoch = (core.steps // core.smdp_refresh, core.threshold_raises)
-        if epoch != self._epoch or len(self._cache) > core.max_cache:
+        period = core.steps // core.smdp_refresh
+        stale = period != self._period and core.model.reweights != self._reweights  # stochastic drift
+        if stale or core.threshold_raises != self._raises or len(self._cache) > core.max_cache:
             self._cache.clear()
             self._values.clear()
-            self._epoch = epoch
+            self._period, self._reweights, self._raises = period, core.model.reweights, core.threshold_raises
             self._structure = core.model.structure_version
         elif core.model.structure_version != self._structure:
             self._cache = {key: out for key, out in self._cache.items() if out.success}
