@@ -49,6 +49,7 @@ class TaskSelection:
         self._cache: dict[tuple[tuple[int, ...], int], TaskOutcome] = {}
         self._masks: dict[tuple[int, ...], tuple[np.ndarray, bool]] = {}  # state -> (applicable, finished)
         self._values: dict[tuple[int, ...], float] = {}  # the SMDP's values, kept across calls
+        self._failed: set[tuple[tuple[int, ...], int]] = set()  # cached failures, redone when a pair becomes known
         self._period, self._reweights, self._raises, self._structure = -1, -1, 0, -1
         self.constructions = 0
         self.simulations = 0
@@ -96,11 +97,14 @@ class TaskSelection:
         stale = period != self._period and core.model.reweights != self._reweights  # stochastic drift
         if stale or core.threshold_raises != self._raises or len(self._cache) > core.max_cache:
             self._cache.clear()
+            self._failed.clear()
             self._values.clear()
             self._period, self._reweights, self._raises = period, core.model.reweights, core.threshold_raises
             self._structure = core.model.structure_version
         elif core.model.structure_version != self._structure:
-            self._cache = {key: out for key, out in self._cache.items() if out.success}
+            for key in self._failed:
+                self._cache.pop(key, None)
+            self._failed.clear()
             self._structure = core.model.structure_version
 
     def outcome(self, state: tuple[int, ...], i: int) -> TaskOutcome:
@@ -120,6 +124,8 @@ class TaskSelection:
         else:
             result = core.selections[child.name].simulate(state, seed)
         self._cache[(state, i)] = result
+        if not result.success:
+            self._failed.add((state, i))
         self.simulations += 1
         return result
 
