@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     if args.problem == "eight-objects":
-        eight_objects(args.episodes or 3000)
+        eight_objects(args.episodes or 300)
         return
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         if args.problem == "two-objects":
