@@ -118,6 +118,7 @@ class CSRLCore:
         self.smdp_refresh, self.max_smdp_states, self.max_cache = smdp_refresh, max_smdp_states, max_cache
         self.learned_termination = hierarchy.goal is None
         self.rng = np.random.default_rng(seed)
+        self.base_seed = 0 if seed is None else int(seed)
         self.steps = 0
         self.model = FactoredModel(hierarchy, m)
         self.v_max = r_max / (1.0 - gamma)

@@ -16,6 +16,7 @@ distributions at every step); the cache is bounded by ``max_cache`` entries.
 
 from __future__ import annotations
 
+import zlib
 from collections import deque
 from typing import TYPE_CHECKING
 
@@ -43,6 +44,7 @@ class TaskSelection:
         self.core = core
         h = core.hierarchy
         self.parent = parent
+        self.level = 0 if parent == "root" else 1 + [n.name for n in h.nodes].index(parent)
         self.children: list[Task] = [h.node(c) for c in (h.root if parent == "root" else h.node(parent).children) if isinstance(h.node(c), Task)]
         self.names = [c.name for c in self.children]
         self.goal = h.goal if parent == "root" else h.node(parent).goal
@@ -115,7 +117,11 @@ class TaskSelection:
             return hit
         core = self.core
         child = self.children[i]
-        seed = int(core.rng.integers(2**31 - 1))
+        # The rollouts' seed is a function of what is simulated and of the learning history,
+        # not a draw from the generator: a cache hit then consumes nothing, so a loaded model
+        # (whose cache starts empty) simulates exactly like the original.
+        key = np.array([*state, i, self.level, core.model.version, core.base_seed], dtype=np.int64)
+        seed = zlib.crc32(key.tobytes()) & 0x7FFFFFFF
         if child.name in core.nodes:
             result = simulate_task(
                 core.packed, core.nodes[child.name], np.asarray(state), core.num_sim, core.num_steps,

@@ -183,19 +183,23 @@ def test_save_load_round_trip(tmp_path, trained):
         np.testing.assert_array_equal(loaded.core.nodes[name].values, node.values)
 
 
-def test_loaded_model_continues_exactly_like_the_original(tmp_path):
-    original = CSRL(ENV_ID, seed=5).learn(2500)
+@pytest.mark.parametrize("env_id", [ENV_ID, "CSRL/PickupPlace2-v0", "CSRL/Household-v0"])
+def test_loaded_model_continues_exactly_like_the_original(tmp_path, env_id):
+    """Also with task selection by simulation (whose cache a loaded model does not have)."""
+    original = CSRL(env_id, seed=5).learn(2500)
     original.save(tmp_path / "m.zip")
     loaded = CSRL.load(tmp_path / "m.zip")
     for model in (original, loaded):
-        venv = DummyVecEnv([lambda: gym.make(ENV_ID)])
+        venv = DummyVecEnv([lambda: Monitor(gym.make(env_id))])
         venv.seed(11)
         model.set_env(venv)
         model.learn(2500, reset_num_timesteps=False)
     assert loaded.num_timesteps == original.num_timesteps == 5000
+    assert loaded.env.env_method("get_episode_rewards") == original.env.env_method("get_episode_rewards")
     for key, arr in original.core.model.state_dict().items():
         np.testing.assert_array_equal(loaded.core.model.state_dict()[key], arr, err_msg=key)
-    np.testing.assert_array_equal(loaded.predict(all_states())[0], original.predict(all_states())[0])
+    if env_id == ENV_ID:
+        np.testing.assert_array_equal(loaded.predict(all_states())[0], original.predict(all_states())[0])
 
 
 def test_saved_state_is_arrays_and_json(tmp_path, trained):
