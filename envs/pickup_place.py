@@ -69,6 +69,23 @@ def cell_xy(cell: int) -> tuple[int, int]:
     return int(cell) % WIDTH, int(cell) // WIDTH
 
 
+def map_position(cell: int) -> tuple[int, int]:
+    """(row, column) of a cell in the ASCII :data:`MAP`."""
+    x, y = cell_xy(cell)
+    return 1 + (HEIGHT - 1 - y), 1 + 2 * x
+
+
+def ansi_render(env: gym.Env) -> str | None:
+    """``env._render_text()``, or ``None`` with gymnasium's warning when no render mode was set."""
+    if env.render_mode is None:
+        gym.logger.warn(
+            "You are calling render method without specifying any render mode. "
+            f'You can specify the render_mode at initialization, e.g. {type(env).__name__}(render_mode="ansi")'
+        )
+        return None
+    return env._render_text()
+
+
 def _build_next_cell() -> np.ndarray:
     """Table ``int64[100, 4]`` of the robot's cell after each move (walls and border keep it in place)."""
     table = np.empty((N_CELLS, len(MOVES)), dtype=np.int64)
@@ -293,21 +310,12 @@ class PickupPlaceEnv(gym.Env):
 
     def render(self):
         """The ansi picture of the grid (``None`` with a warning when ``render_mode`` is None)."""
-        if self.render_mode is None:
-            gym.logger.warn(
-                "You are calling render method without specifying any render mode. "
-                'You can specify the render_mode at initialization, e.g. PickupPlaceEnv(render_mode="ansi")'
-            )
-            return None
-        return self._render_text()
+        return ansi_render(self)
 
     def _render_text(self) -> str:
         """Text picture: map with the robot, object and destination highlighted, plus a status line."""
         out = [list(row) for row in MAP]
-
-        def pos(cell: int) -> tuple[int, int]:
-            x, y = cell_xy(cell)
-            return 1 + (HEIGHT - 1 - y), 1 + 2 * x
+        pos = map_position
 
         di, dj = pos(_LANDMARK_CELLS_LIST[self.destination])
         out[di][dj] = utils.colorize(out[di][dj], "magenta")

@@ -37,7 +37,9 @@ from .pickup_place import (
     REWARD_DELIVER,
     REWARD_ILLEGAL,
     REWARD_STEP,
+    ansi_render,
     cell_xy,
+    map_position,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -304,21 +306,12 @@ class PickupPlaceNEnv(gym.Env):
 
     def render(self):
         """The ansi picture of the grid (``None`` with a warning when ``render_mode`` is None)."""
-        if self.render_mode is None:
-            gym.logger.warn(
-                "You are calling render method without specifying any render mode. "
-                'You can specify the render_mode at initialization, e.g. PickupPlaceNEnv(render_mode="ansi")'
-            )
-            return None
-        return self._render_text()
+        return ansi_render(self)
 
     def _render_text(self) -> str:
         """Text picture: map with the robot, waiting objects and destinations highlighted, plus a status line."""
         out = [list(row) for row in MAP]
-
-        def pos(cell: int) -> tuple[int, int]:
-            x, y = cell_xy(cell)
-            return 1 + (HEIGHT - 1 - y), 1 + 2 * x
+        pos = map_position
 
         s = self._state
         objects = [(s[i], s[i + 1], s[i + 2]) for i in range(1, len(s), 3)]
