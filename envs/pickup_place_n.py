@@ -26,7 +26,6 @@ import numpy as np
 from gymnasium import spaces, utils
 
 from .pickup_place import (
-    HEIGHT,
     LANDMARK_CELLS,
     LANDMARK_LETTERS,
     LANDMARKS,
