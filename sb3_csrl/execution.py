@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_csrl.hierarchy import Hierarchy, condition_mask
+from sb3_csrl.hierarchy import Hierarchy
 from sb3_csrl.model import FactoredModel, NodeModel
 
 
@@ -31,12 +31,7 @@ class InputSetSelection:
 
     def _applicable(self, states: np.ndarray) -> np.ndarray:
         """Mask [N, n_tasks] of the tasks that may start in each state."""
-        names = self.hierarchy.feature_names
-        columns = {name: states[:, i] for i, name in enumerate(names)}
-        n = states.shape[0]
-        return np.stack(
-            [condition_mask(t.input, columns, n) & ~condition_mask(t.goal, columns, n) for t in self.tasks], axis=1
-        )
+        return self.hierarchy.can_start(self.tasks, states)
 
     def select_many(self, states: np.ndarray) -> np.ndarray:
         """Index (into ``hierarchy.root``) of the task to run in each state [N, n_features]."""
@@ -127,11 +122,6 @@ class CSRLCore:
         else:
             names = [name for name in hierarchy.executable_tasks() if not hierarchy.is_composite(name)]
         self.nodes = {name: NodeModel(self.model, name, gamma, self.v_max, tol, self.learned_termination) for name in names}
-        if planning == "global" and hierarchy.goal is not None:
-            node = self.nodes["root"]
-            cols = node._digits(np.arange(node.n_states, dtype=np.int64))
-            node.terminal = condition_mask(hierarchy.goal, {hierarchy.feature_names[f]: v for f, v in cols.items()}, node.n_states)
-            node.values[node.terminal] = 0.0
         self.selections: dict[str, Any] = {}
         self.selector = None
         if planning == "hierarchical":

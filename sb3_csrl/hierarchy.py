@@ -288,6 +288,15 @@ class Hierarchy:
     def tasks(self) -> list[Task]:
         return [n for n in self.nodes if isinstance(n, Task)]
 
+    def columns(self, states: np.ndarray) -> dict[str, np.ndarray]:
+        """Feature name -> column of feature vectors [N, n_features], for :func:`condition_mask`."""
+        return {name: states[:, i] for i, name in enumerate(self.features)}
+
+    def can_start(self, tasks: Sequence[Task], states: np.ndarray) -> np.ndarray:
+        """Mask [N, len(tasks)]: the task's input set holds and its goal does not."""
+        cols, n = self.columns(states), states.shape[0]
+        return np.stack([condition_mask(t.input, cols, n) & ~condition_mask(t.goal, cols, n) for t in tasks], axis=1)
+
     def is_composite(self, name: str) -> bool:
         """A task with child tasks: it runs by selecting among them (its own SMDP)."""
         return any(isinstance(self._by_name[c], Task) for c in self._by_name[name].children)

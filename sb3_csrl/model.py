@@ -385,12 +385,10 @@ class NodeModel:
             for f, st in zip(comp.features, comp_strides):
                 offset += ((values // st) % nvec[f]) * self._stride_of[f]
             self.component_offset.append(offset)
-        if name == "root":
-            self.terminal = np.zeros(self.n_states, dtype=bool)
-        else:
-            node = h.node(name)
-            goal = getattr(node, "goal", None)
-            self.terminal = condition_mask(goal, {h.feature_names[f]: digits[f] for f in self.features}, self.n_states) if goal is not None else np.zeros(self.n_states, dtype=bool)
+        # goal states are terminal: the root's goal (if the hierarchy gives one) or the task's
+        goal = h.goal if name == "root" else getattr(h.node(name), "goal", None)
+        columns = {h.feature_names[f]: digits[f] for f in self.features}
+        self.terminal = condition_mask(goal, columns, self.n_states) if goal is not None else np.zeros(self.n_states, dtype=bool)
         del digits
         S, A = self.n_states, len(self.actions)
         self.nxt = np.zeros((S, A, 1), dtype=np.int64)

@@ -58,19 +58,15 @@ class TaskSelection:
 
     # -- applicability ----------------------------------------------------------------------
 
-    def _columns(self, states: np.ndarray) -> dict[str, np.ndarray]:
-        return {name: states[:, i] for i, name in enumerate(self.core.hierarchy.feature_names)}
-
     def applicable(self, states: np.ndarray) -> np.ndarray:
         """Mask [N, n_children]: the child's input set holds and its goal does not."""
-        cols, n = self._columns(states), states.shape[0]
-        return np.stack([condition_mask(c.input, cols, n) & ~condition_mask(c.goal, cols, n) for c in self.children], axis=1)
+        return self.core.hierarchy.can_start(self.children, states)
 
     def finished(self, states: np.ndarray) -> np.ndarray:
         """Mask [N]: the parent's goal holds (its SMDP ends there)."""
         if self.goal is None:
             return np.zeros(states.shape[0], dtype=bool)
-        return condition_mask(self.goal, self._columns(states), states.shape[0])
+        return condition_mask(self.goal, self.core.hierarchy.columns(states), states.shape[0])
 
     def masks(self, state: tuple[int, ...]) -> tuple[np.ndarray, bool]:
         """(applicable children, parent goal holds) at one state; the conditions never change,
