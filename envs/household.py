@@ -448,6 +448,9 @@ class HouseholdEnv(gym.Env):
     - -5 for a task action in a wrong place, facing or state (task already done, or delivering
       the mail before fetching it). The state is then unchanged.
 
+    With ``sparse=True`` only the chores pay: +40 for a task action that completes its task,
+    0 for everything else (no step cost, no penalty).
+
     ## Starting State
     The robot starts on a uniformly random free cell (any room or the corridor: 344 cells) with a
     uniformly random orientation, all ten flags 0.
@@ -486,6 +489,9 @@ class HouseholdEnv(gym.Env):
 
     `slip=0.1`: the probability that a forward or turn action fails (``0 <= slip < 1``).
 
+    `sparse=False`: ``True`` pays only the completed chores (see Rewards), the reward structure
+    where only the goals pay; :meth:`optimal_value` and :meth:`optimal_mean_return` follow it.
+
     ``reset(options={"state": [cell, orientation, *flags]})`` starts from a given state instead
     of a random one (for tests and evaluations).
 
@@ -494,18 +500,24 @@ class HouseholdEnv(gym.Env):
     Model-Based Hierarchical Reinforcement Learning," AAAI 2017.
 
     ## Version History
-    * v0: Initial version release; the ``"rgb_array"`` and ``"human"`` render modes were added
-      later besides ``"ansi"`` (dynamics, observations and rewards unchanged, so still v0)
+    * v0: Initial version release; the ``"rgb_array"`` and ``"human"`` render modes and the
+      ``sparse`` argument were added later (the default dynamics, observations and rewards
+      unchanged, so still v0)
     """
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 4}
 
-    def __init__(self, render_mode: str | None = None, slip: float = 0.1):
+    def __init__(self, render_mode: str | None = None, slip: float = 0.1, sparse: bool = False):
         check_render_mode(render_mode, self.metadata["render_modes"])
         if not 0.0 <= float(slip) < 1.0:
             raise ValueError(f"slip must be in [0, 1), got {slip!r}")
+        if not isinstance(sparse, (bool, np.bool_)):
+            raise ValueError(f"sparse must be True or False, got {sparse!r}")
         self.render_mode = render_mode
         self.slip = float(slip)
+        self.sparse = bool(sparse)
+        # (navigation and door actions, a completed chore, a task action in a wrong state)
+        self._step_reward, self._wrong_reward = (0.0, 0.0) if self.sparse else (REWARD_STEP, REWARD_WRONG)
         self.observation_space = spaces.MultiDiscrete(NVEC, dtype=np.int64)
         self.action_space = spaces.Discrete(len(ACTION_NAMES))
         self._pair = pair_index(int(FREE_CELLS[0]), NORTH)
@@ -566,13 +578,13 @@ class HouseholdEnv(gym.Env):
         terminated = False
         pair = self._pair
         if a == FORWARD:
-            reward = REWARD_STEP
+            reward = self._step_reward
             nxt = _FORWARD_LIST[pair]
             if nxt != pair and self.np_random.random() >= self.slip:
                 self._pair = nxt
                 self._state[0] = nxt >> 2
         elif a == TURN_LEFT or a == TURN_RIGHT:
-            reward = REWARD_STEP
+            reward = self._step_reward
             if not _BLOCKED_LIST[pair >> 2] and self.np_random.random() >= self.slip:
                 o = ((pair & 3) + (3 if a == TURN_LEFT else 1)) & 3
                 self._pair = (pair & ~3) | o
@@ -587,9 +599,9 @@ class HouseholdEnv(gym.Env):
                 reward = REWARD_TASK
                 terminated = self._n_done == N_TASKS
             else:
-                reward = REWARD_WRONG
+                reward = self._wrong_reward
         elif FIRST_DOOR_ACTION <= a < len(ACTION_NAMES):
-            reward = REWARD_STEP
+            reward = self._step_reward
             nxt = _DOOR_LIST[a - FIRST_DOOR_ACTION][pair]
             if nxt != pair:
                 self._pair = nxt
@@ -661,17 +673,18 @@ class HouseholdEnv(gym.Env):
             j = NAVIGATION_ACTIONS.index(a)
             nxt, p = int(tables.next_pair[j, pair]), float(tables.success[j, pair])
             moved = (nxt >> 2, nxt & 3, *flags)
+            step = self._step_reward
             if p >= 1.0:
-                return [(1.0, moved, REWARD_STEP, False)]
+                return [(1.0, moved, step, False)]
             if p <= 0.0:
-                return [(1.0, s, REWARD_STEP, False)]
-            return [(p, moved, REWARD_STEP, False), (1.0 - p, s, REWARD_STEP, False)]
+                return [(1.0, s, step, False)]
+            return [(p, moved, step, False), (1.0 - p, s, step, False)]
         i = a - FIRST_TASK_ACTION
         if pair == SPOT_PAIRS[i] and flags[i] == 0 and (i != DELIVER or flags[FETCH] == 1):
             new_flags = list(flags)
             new_flags[i] = 1
             return [(1.0, (s[0], s[1], *new_flags), REWARD_TASK, all(new_flags))]
-        return [(1.0, s, REWARD_WRONG, False)]
+        return [(1.0, s, self._wrong_reward, False)]
 
     def navigation_tables(self) -> NavigationTables:
         """The :class:`NavigationTables` of this environment's slip probability (cached)."""
@@ -690,8 +703,10 @@ class HouseholdEnv(gym.Env):
         s = np.asarray(state, dtype=np.int64).reshape(-1)
         if s.shape != (len(NVEC),) or not self.observation_space.contains(s) or BLOCKED[s[0]]:
             raise ValueError(f"invalid state {state!r}")
-        dist, w = self._optimal_tables()
         mask = int(sum(int(v) << i for i, v in enumerate(s[2:])))
+        if self.sparse:  # no step costs: every chore left can be done, each paying REWARD_TASK
+            return REWARD_TASK * (N_TASKS - bin(mask).count("1"))
+        dist, w = self._optimal_tables()
         if mask == (1 << N_TASKS) - 1:
             return 0.0
         pair = pair_index(s[0], s[1])
@@ -702,8 +717,10 @@ class HouseholdEnv(gym.Env):
     def optimal_start_values(self) -> np.ndarray:
         """``float64[344 * 4]``: :meth:`optimal_value` of every start state (free cell-major,
         orientation-minor, all flags 0)."""
-        dist, w = self._optimal_tables()
         pairs = (FREE_CELLS[:, None] * N_ORIENTATIONS + np.arange(N_ORIENTATIONS)[None, :]).reshape(-1)
+        if self.sparse:
+            return np.full(len(pairs), REWARD_TASK * N_TASKS)
+        dist, w = self._optimal_tables()
         first = [t for t in range(N_TASKS) if _eligible(0, t)]
         return np.max([REWARD_TASK - dist[t, pairs] + w[1 << t, t] for t in first], axis=0)
 
@@ -713,7 +730,8 @@ class HouseholdEnv(gym.Env):
         The mean of :meth:`optimal_value` over the 1376 equally likely start states (free cell,
         orientation, no flag set), i.e. ``400 -`` the least expected number of navigation and
         door steps to do all ten tasks. It ignores the 1000-step cap, which the optimal policy
-        exceeds with negligible probability.
+        exceeds with negligible probability. With ``sparse=True`` nothing but the chores pays,
+        so it is 400: every policy that does all ten within the cap is optimal.
         """
         return float(self.optimal_start_values().mean())
 

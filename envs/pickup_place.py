@@ -318,6 +318,9 @@ class PickupPlaceEnv(gym.Env):
     - -10 for a pickup or putdown in a wrong state (pickup while holding or away from the object;
       putdown while not holding or away from the destination). The state is then unchanged.
 
+    With ``sparse=True`` only the delivery pays: +20 for it, 0 for everything else (no step
+    cost, no penalty), the reward structure where only the goal pays.
+
     ## Starting State
     The robot starts in a uniformly random cell (100), the object at a uniformly random landmark
     (8), not held, and the destination uniformly among the 7 other landmarks: 5,600 start states.
@@ -338,6 +341,8 @@ class PickupPlaceEnv(gym.Env):
     env = gym.make("CSRL/PickupPlace-v0", render_mode="ansi")
     env = gym.make("CSRL/PickupPlace-v0", render_mode="rgb_array")  # frames, e.g. for RecordVideo
     ```
+
+    `sparse=False`: ``True`` pays only the delivery (see Rewards); :meth:`exact_model` follows it.
 
     `render_mode=None`: one of ``metadata["render_modes"]``, ``["ansi", "rgb_array", "human"]``,
     or ``None`` (no rendering); any other value raises ``ValueError``.
@@ -364,14 +369,17 @@ class PickupPlaceEnv(gym.Env):
     Hierarchical Reinforcement Learning," AAAI 2017.
 
     ## Version History
-    * v0: Initial version release; the ``"rgb_array"`` and ``"human"`` render modes were added
-      later besides ``"ansi"`` (dynamics, observations and rewards unchanged, so still v0)
+    * v0: Initial version release; the ``"rgb_array"`` and ``"human"`` render modes and the
+      ``sparse`` argument were added later (the default dynamics, observations and rewards
+      unchanged, so still v0)
     """
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 4}
 
-    def __init__(self, render_mode: str | None = None):
+    def __init__(self, render_mode: str | None = None, sparse: bool = False):
         self.render_mode = check_render_mode(render_mode, self.metadata["render_modes"])
+        self.sparse = _check_sparse(sparse)
+        self._step_reward, self._illegal_reward = (0.0, 0.0) if self.sparse else (REWARD_STEP, REWARD_ILLEGAL)
         self.observation_space = spaces.MultiDiscrete(NVEC, dtype=np.int64)
         self.action_space = spaces.Discrete(len(ACTION_NAMES))
         self.robot = 0
@@ -420,20 +428,20 @@ class PickupPlaceEnv(gym.Env):
         terminated = False
         if a < 4:
             self.robot = _NEXT_CELL_LIST[self.robot][a]
-            reward = REWARD_STEP
+            reward = self._step_reward
         elif a == PICKUP:
             if self.held == 0 and self.robot == _LANDMARK_CELLS_LIST[self.object]:
                 self.held = 1
-                reward = REWARD_STEP
+                reward = self._step_reward
             else:
-                reward = REWARD_ILLEGAL
+                reward = self._illegal_reward
         elif a == PUTDOWN:
             if self.held == 1 and self.robot == _LANDMARK_CELLS_LIST[self.destination]:
                 self.held = 0  # the object feature stays where it was picked up
                 reward = REWARD_DELIVER
                 terminated = True
             else:
-                reward = REWARD_ILLEGAL
+                reward = self._illegal_reward
         else:
             raise ValueError(f"invalid action {action!r}: must be in 0..5")
         self.last_action = a
@@ -481,11 +489,19 @@ class PickupPlaceEnv(gym.Env):
 
     def exact_model(self) -> ExactModel:
         """The true transition table over all 12,800 feature vectors (vectorized; independent of the current state)."""
-        return pickup_place_exact_model()
+        return pickup_place_exact_model(self.sparse)
 
 
-def pickup_place_exact_model() -> ExactModel:
-    """Build the :class:`ExactModel` of the pickup-and-place domain with numpy (one pass per action)."""
+def _check_sparse(sparse: Any) -> bool:
+    if not isinstance(sparse, (bool, np.bool_)):
+        raise ValueError(f"sparse must be True or False, got {sparse!r}")
+    return bool(sparse)
+
+
+def pickup_place_exact_model(sparse: bool = False) -> ExactModel:
+    """Build the :class:`ExactModel` of the pickup-and-place domain with numpy (one pass per
+    action); ``sparse=True``: the rewards of ``PickupPlaceEnv(sparse=True)`` (only the delivery pays)."""
+    step_reward, illegal_reward = (0.0, 0.0) if _check_sparse(sparse) else (REWARD_STEP, REWARD_ILLEGAL)
     n_states = int(np.prod(NVEC))
     robot, obj, held, dest = np.unravel_index(np.arange(n_states, dtype=np.int64), NVEC)
     n_actions = len(ACTION_NAMES)
@@ -496,15 +512,15 @@ def pickup_place_exact_model() -> ExactModel:
         new_robot, new_held = robot, held
         if a in MOVES:
             new_robot = NEXT_CELL[robot, a]
-            reward[:, a] = REWARD_STEP
+            reward[:, a] = step_reward
         elif a == PICKUP:
             ok = (held == 0) & (robot == LANDMARK_CELLS[obj])
             new_held = np.where(ok, 1, held)
-            reward[:, a] = np.where(ok, REWARD_STEP, REWARD_ILLEGAL)
+            reward[:, a] = np.where(ok, step_reward, illegal_reward)
         else:  # PUTDOWN
             ok = (held == 1) & (robot == LANDMARK_CELLS[dest])
             new_held = np.where(ok, 0, held)
-            reward[:, a] = np.where(ok, REWARD_DELIVER, REWARD_ILLEGAL)
+            reward[:, a] = np.where(ok, REWARD_DELIVER, illegal_reward)
             terminated[:, a] = ok
         next_state[:, a] = np.ravel_multi_index((new_robot, obj, new_held, dest), NVEC)
     # Start states: held = 0 and object != destination, any robot cell.

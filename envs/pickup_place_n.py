@@ -38,6 +38,7 @@ from .pickup_place import (
     REWARD_DELIVER,
     REWARD_ILLEGAL,
     REWARD_STEP,
+    _check_sparse,
     cell_xy,
     draw_pickup_place,
     map_position,
@@ -187,6 +188,10 @@ class PickupPlaceNEnv(gym.Env):
     The optimal return from a start is therefore ``19 n`` minus the fewest moves that visit every
     object's landmark and then its destination (:func:`optimal_return`).
 
+    With ``sparse=True`` only the deliveries pay: +20 each, 0 for everything else (no step cost,
+    no penalty). Every policy that delivers all objects within the cap then earns the optimal
+    undiscounted return ``20 n``; the shortest deliveries are still those of :func:`optimal_return`.
+
     ## Starting State
     The robot starts in a uniformly random cell (100). Each object independently starts at a
     uniformly random landmark (8), waiting, with its destination uniform among the 7 other
@@ -212,6 +217,8 @@ class PickupPlaceNEnv(gym.Env):
     ```
 
     `n_objects=2`: the number of objects, an int in 1..8 (else ``ValueError``).
+
+    `sparse=False`: ``True`` pays only the deliveries (see Rewards).
 
     `render_mode=None`: one of ``metadata["render_modes"]``, ``["ansi", "rgb_array", "human"]``,
     or ``None`` (no rendering); any other value raises ``ValueError``.
@@ -243,15 +250,18 @@ class PickupPlaceNEnv(gym.Env):
     Hierarchical Reinforcement Learning," AAAI 2017.
 
     ## Version History
-    * v0: Initial version release; the ``"rgb_array"`` and ``"human"`` render modes were added
-      later besides ``"ansi"`` (dynamics, observations and rewards unchanged, so still v0)
+    * v0: Initial version release; the ``"rgb_array"`` and ``"human"`` render modes and the
+      ``sparse`` argument were added later (the default dynamics, observations and rewards
+      unchanged, so still v0)
     """
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 4}
 
-    def __init__(self, n_objects: int = 2, render_mode: str | None = None):
+    def __init__(self, n_objects: int = 2, render_mode: str | None = None, sparse: bool = False):
         self.n_objects = _check_n_objects(n_objects)
         self.render_mode = check_render_mode(render_mode, self.metadata["render_modes"])
+        self.sparse = _check_sparse(sparse)
+        self._step_reward, self._illegal_reward = (0.0, 0.0) if self.sparse else (REWARD_STEP, REWARD_ILLEGAL)
         self.features = pickup_place_n_features(self.n_objects)
         self.action_names = pickup_place_n_action_names(self.n_objects)
         self.observation_space = spaces.MultiDiscrete(list(self.features.values()), dtype=np.int64)
@@ -299,14 +309,14 @@ class PickupPlaceNEnv(gym.Env):
         s = self._state
         if 0 <= a < 4:
             s[0] = _NEXT_CELL_LIST[s[0]][a]
-            reward = REWARD_STEP
+            reward = self._step_reward
         elif 4 <= a < 4 + n:  # pickup_j
             i = 3 * (a - 4) + 1  # index of object_j; status_j follows, then destination_j
             if s[i + 1] == WAITING and s[0] == _LANDMARK_CELLS_LIST[s[i]]:
                 s[i + 1] = HELD
-                reward = REWARD_STEP
+                reward = self._step_reward
             else:
-                reward = REWARD_ILLEGAL
+                reward = self._illegal_reward
         elif 4 + n <= a < 4 + 2 * n:  # putdown_j
             i = 3 * (a - 4 - n) + 1
             if s[i + 1] == HELD and s[0] == _LANDMARK_CELLS_LIST[s[i + 2]]:
@@ -314,7 +324,7 @@ class PickupPlaceNEnv(gym.Env):
                 self._undelivered -= 1
                 reward = REWARD_DELIVER
             else:
-                reward = REWARD_ILLEGAL
+                reward = self._illegal_reward
         else:
             raise ValueError(f"invalid action {action!r}: must be in 0..{3 + 2 * n}")
         self.last_action = a
@@ -442,6 +452,33 @@ def _split_states(states: Any) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
     return n, robot, obj, status, dest
 
 
+def transition(states: Any, actions: Any, sparse: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The exact step of many states at once: ``(next states, rewards, terminated)`` for states
+    ``int64[N, 1 + 3n]`` and actions ``int[N]``, as :meth:`PickupPlaceNEnv.step` would give them
+    (vectorized; for evaluations that roll a policy out from many starts)."""
+    n, robot, obj, status, dest = _split_states(states)
+    actions = np.asarray(actions, dtype=np.int64).reshape(-1)
+    if actions.shape[0] != robot.shape[0] or actions.min(initial=0) < 0 or actions.max(initial=0) >= 4 + 2 * n:
+        raise ValueError(f"actions must be {robot.shape[0]} ids in 0..{3 + 2 * n}")
+    step_reward, illegal_reward = (0.0, 0.0) if _check_sparse(sparse) else (REWARD_STEP, REWARD_ILLEGAL)
+    nxt = np.array(states, dtype=np.int64).reshape(robot.shape[0], -1)
+    rows = np.arange(robot.shape[0])
+    reward = np.full(robot.shape[0], step_reward)
+    move = actions < 4
+    nxt[move, 0] = NEXT_CELL[robot[move], actions[move]]
+    j = np.where(move, 0, (actions - 4) % n)  # the object a pickup or putdown acts on
+    pickup, putdown = (actions >= 4) & (actions < 4 + n), actions >= 4 + n
+    at = robot == np.where(pickup, LANDMARK_CELLS[obj[rows, j]], LANDMARK_CELLS[dest[rows, j]])
+    ok_pick = pickup & (status[rows, j] == WAITING) & at
+    ok_put = putdown & (status[rows, j] == HELD) & at
+    nxt[ok_pick, 2 + 3 * j[ok_pick]] = HELD
+    nxt[ok_put, 2 + 3 * j[ok_put]] = DELIVERED
+    reward[(pickup | putdown) & ~(ok_pick | ok_put)] = illegal_reward
+    reward[ok_put] = REWARD_DELIVER
+    terminated = (nxt[:, 2::3] == DELIVERED).all(axis=1)
+    return nxt, reward, terminated
+
+
 def _reward_without_travel(status: np.ndarray) -> np.ndarray:
     """``+20`` per undelivered object and ``-1`` per waiting one (its pickup): the return before moves."""
     return REWARD_DELIVER * (status != DELIVERED).sum(axis=1) + REWARD_STEP * (status == WAITING).sum(axis=1)
@@ -529,6 +566,58 @@ def optimal_return(states: Any) -> np.ndarray:
     """
     _, robot, obj, status, dest = _split_states(states)
     return (_reward_without_travel(status) - _min_travel(robot, obj, dest, status)).astype(np.float64)
+
+
+def optimal_discounted_return(states: Any, gamma: float, sparse: bool = False) -> np.ndarray:
+    """The exact optimal discounted return ``float64[N]`` from each state (rewards of
+    ``PickupPlaceNEnv(sparse=sparse)``, the first step undiscounted).
+
+    Between two visits the robot walks a shortest path (every move pays the same, and the
+    visit's reward comes sooner), so the optimum is a dynamic program over (statuses, visit
+    point) as in :func:`optimal_return`, with a visit after ``h`` moves worth
+    ``r_step (1 - gamma^h) / (1 - gamma) + gamma^h r_visit + gamma^(h + 1) V(after)``. With
+    several objects the discounted optimum need not be the shortest total tour: with
+    ``sparse=True`` an early first delivery can be worth more than a shorter whole.
+    """
+    _, robot, obj, status, dest = _split_states(states)
+    step, pick = (0.0, 0.0) if _check_sparse(sparse) else (REWARD_STEP, REWARD_STEP)
+    n_states, n = obj.shape
+    digits, powers, levels = _progress_table(n)
+    points = np.empty((n_states, 2 * n), dtype=np.int64)
+    points[:, 0::2], points[:, 1::2] = obj, dest
+    hop = LANDMARK_DIST[points[:, :, None], points[:, None, :]]  # [N, 2n, 2n]
+
+    def leg(h: np.ndarray, reward: float, after: np.ndarray) -> np.ndarray:
+        g = gamma ** h.astype(np.float64)
+        return step * (1.0 - g) / (1.0 - gamma) + g * reward + g * gamma * after
+
+    values = np.zeros((3**n, 2 * n, n_states))  # V[statuses, at visit point, state]
+    for idx in levels[1:]:
+        best = np.full((idx.size, 2 * n, n_states), -np.inf)
+        for j in range(n):
+            pj = digits[idx, j]
+            sel = np.flatnonzero(pj < DELIVERED)
+            if sel.size == 0:
+                continue
+            nxt = 2 * j + pj[sel]  # object j's landmark (waiting) or destination (held)
+            reward = np.where(pj[sel] == WAITING, pick, REWARD_DELIVER)[:, None, None]
+            h = hop[:, :, nxt].transpose(2, 1, 0)  # [sel, from point, state]
+            g = gamma ** h.astype(np.float64)
+            cand = step * (1.0 - g) / (1.0 - gamma) + g * reward + g * gamma * values[idx[sel] + powers[j], nxt, :][:, None, :]
+            best[sel] = np.maximum(best[sel], cand)
+        values[idx] = best
+    rows = np.arange(n_states)
+    p = status @ powers
+    out = np.full(n_states, -np.inf)
+    for j in range(n):
+        ok = status[:, j] < DELIVERED
+        point = 2 * j + np.minimum(status[:, j], HELD)
+        landmark = np.where(status[:, j] == WAITING, obj[:, j], dest[:, j])
+        reward = np.where(status[:, j] == WAITING, pick, REWARD_DELIVER)
+        cand = leg(ROBOT_LANDMARK_DIST[robot, landmark], 0.0, values[np.where(ok, p + powers[j], p), point, rows])
+        cand += gamma ** ROBOT_LANDMARK_DIST[robot, landmark].astype(np.float64) * reward
+        out = np.where(ok, np.maximum(out, cand), out)
+    return np.where((status == DELIVERED).all(axis=1), 0.0, out)
 
 
 def optimal_return_by_orders(states: Any) -> np.ndarray:

@@ -163,9 +163,10 @@ def train_main(argv: list[str] | None = None) -> None:
     if exact_model is not None:
         exact = exact_model()
         optimal = exact.optimal_mean_return()
-        achieved = float(exact.evaluate(lambda features: model.predict(features)[0]).mean())
-        print(f"Greedy policy, exact mean return over all {len(exact.initial_states)} start states: "
-              f"{achieved:.4f}   (optimal {optimal:.4f})")
+        for name, deterministic in (("Deployment policy", True), ("Exploring policy ", False)):
+            achieved = float(exact.evaluate(lambda features: model.predict(features, deterministic=deterministic)[0]).mean())
+            print(f"{name} (predict deterministic={deterministic}), exact mean return over all "
+                  f"{len(exact.initial_states)} start states: {achieved:.4f}   (optimal {optimal:.4f})")
     eval_env = Monitor(gym.make(args.env))
     eval_env.reset(seed=args.seed)  # the same evaluation starts on every run with this seed
     mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)

@@ -6,7 +6,8 @@ SB3's callbacks, progress bar and logger), ``predict`` through :class:`TabularPo
 atomic ``save`` and a ``load`` that refuses foreign or truncated zips. A subclass builds its
 learner in ``_setup_model`` as ``self.core``: an object with ``act(state)``,
 ``observe(state, action, reward, next_state, terminated, episode_end)``,
-``greedy_actions(states)``, ``stats()``, ``rng`` and ``state_dict`` / ``load_state_dict``.
+``greedy_actions(states)`` (the exploring policy), ``deployed_actions(states)`` (the
+deployment policy), ``stats()``, ``rng`` and ``state_dict`` / ``load_state_dict``.
 """
 
 from __future__ import annotations
@@ -394,12 +395,20 @@ class TabularModelBased(BaseAlgorithm):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Greedy action(s) for one observation or a batch (the policy is deterministic)."""
+        """Action(s) for one observation or a batch: with ``deterministic=True`` the deployment
+        policy (greedy in the model as learned, pairs never seen pessimistic: what
+        ``evaluate_policy`` and ``EvalCallback`` evaluate), otherwise the policy ``learn`` acts
+        with (R-MAX's optimistic greedy policy). Both are pure queries: they change nothing
+        the learner keeps (see :class:`~sb3_csrl.policies.TabularPolicy`)."""
         return self.policy.predict(observation, state, episode_start, deterministic)
 
     def greedy_actions(self, states: np.ndarray) -> np.ndarray:
-        """Greedy actions for feature vectors [N, n_features] (what ``predict`` returns)."""
+        """The exploring greedy actions for feature vectors [N, n_features] (``predict(..., deterministic=False)``)."""
         return self.core.greedy_actions(np.asarray(states, dtype=np.int64))
+
+    def deployed_actions(self, states: np.ndarray) -> np.ndarray:
+        """The deployment policy's actions for feature vectors [N, n_features] (``predict(..., deterministic=True)``)."""
+        return self.core.deployed_actions(np.asarray(states, dtype=np.int64))
 
     @classmethod
     def _format_key(cls) -> str:

@@ -154,3 +154,88 @@ def check_condition(cond: Condition, where: str, features: Mapping[str, int], al
                 raise HierarchyError(
                     f"{where}: value {v!r} of feature {key!r} is outside 0..{features[key] - 1}"
                 )
+
+
+# -- pseudo-rewards (MAXQ's R~ on a task's goal states) ------------------------------------
+
+#: A pseudo-reward on the goal states of a task (Dietterich's R~): a number (every goal
+#: state), or rules ``[(condition, value), ...]`` on the task's features, the first whose
+#: condition holds giving the value (0 where none does). ``None``: no pseudo-reward.
+PseudoReward = Union[None, float, Sequence[tuple[Condition, float]]]
+
+
+def _rules(spec: PseudoReward) -> list[tuple[Condition, float]]:
+    if spec is None:
+        return []
+    if isinstance(spec, (int, float, np.integer, np.floating)) and not isinstance(spec, bool):
+        return [(None, float(spec))]
+    return [(cond, float(value)) for cond, value in spec]
+
+
+def check_pseudo_reward(spec: PseudoReward, where: str, features: Mapping[str, int], allowed: Sequence[str]) -> PseudoReward:
+    """``spec`` in its canonical form (a float, or a list of ``(condition, float)`` pairs), or
+    a HierarchyError naming the task and what is wrong."""
+    if spec is None:
+        return None
+    if isinstance(spec, bool) or isinstance(spec, (str, Mapping)):
+        raise HierarchyError(f"{where}: a pseudo-reward must be a number or a list of (condition, value) pairs, got {spec!r}")
+    if isinstance(spec, (int, float, np.integer, np.floating)):
+        value = float(spec)
+        if not np.isfinite(value):
+            raise HierarchyError(f"{where}: the pseudo-reward must be finite, got {spec!r}")
+        return value
+    try:
+        rules = list(spec)
+    except TypeError:
+        raise HierarchyError(f"{where}: a pseudo-reward must be a number or a list of (condition, value) pairs, got {spec!r}") from None
+    out = []
+    for i, rule in enumerate(rules):
+        if isinstance(rule, (str, Mapping)) or not hasattr(rule, "__len__") or len(rule) != 2:
+            raise HierarchyError(f"{where}: pseudo-reward rule {i} must be a (condition, value) pair, got {rule!r}")
+        cond, value = rule
+        check_condition(cond, f"{where} pseudo-reward rule {i}", features, allowed)
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not np.isfinite(float(value)):
+            raise HierarchyError(f"{where}: pseudo-reward rule {i} must give a finite number, got {value!r}")
+        out.append((cond, float(value)))
+    return out
+
+
+def pseudo_reward_values(spec: PseudoReward, columns: Mapping[str, np.ndarray], size: int) -> np.ndarray:
+    """The pseudo-reward of ``size`` states given as feature columns (the first rule that holds; 0 where none)."""
+    out = np.zeros(size, dtype=np.float64)
+    unset = np.ones(size, dtype=bool)
+    for cond, value in _rules(spec):
+        hit = unset & condition_mask(cond, columns, size)
+        out[hit] = value
+        unset &= ~hit
+    return out
+
+
+def pseudo_reward_to_json(spec: PseudoReward) -> Any:
+    """Plain JSON for a pseudo-reward: a number, or a list of ``[condition, value]`` pairs."""
+    if spec is None or isinstance(spec, float):
+        return spec
+    return [[condition_to_json(cond), float(value)] for cond, value in _rules(spec)]
+
+
+def pseudo_reward_from_json(data: Any, allow_callables: bool = False, where: str = "a pseudo-reward") -> PseudoReward:
+    """The pseudo-reward a JSON value describes (callable conditions as in :func:`condition_from_json`)."""
+    if data is None or isinstance(data, (int, float)) and not isinstance(data, bool):
+        return data
+    if not isinstance(data, list):
+        raise HierarchyError(f"{where} must be a number or a list of [condition, value] pairs, got {data!r}")
+    rules = []
+    for rule in data:
+        if not isinstance(rule, list) or len(rule) != 2:
+            raise HierarchyError(f"{where}: each rule must be a [condition, value] pair, got {rule!r}")
+        rules.append((condition_from_json(rule[0], allow_callables, where), rule[1]))
+    return rules
+
+
+def describe_pseudo_reward(spec: PseudoReward) -> str:
+    """A pseudo-reward in one line, for ``describe()``."""
+    rules = _rules(spec)
+    if len(rules) == 1 and rules[0][0] is None:
+        return f"{rules[0][1]:g} at every goal state"
+    parts = [f"{value:g} where {'always' if cond is None else ('<callable>' if callable(cond) else condition_to_json(cond))}" for cond, value in rules]
+    return "; ".join(parts) + " (first that holds; else 0)"

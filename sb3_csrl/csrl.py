@@ -73,6 +73,10 @@ class CSRL(TabularModelBased):
         learns which of Theorem 1's parents each component needs, a subset being used only
         once a test at ``error_rate`` accepted it (:mod:`sb3_csrl.parents`; see :meth:`describe`)
     :param parent_learning_kwargs: ``error_rate`` (0.05), ``tolerance`` (0.1), ``max_subsets`` (64)
+    :param goal_directed: beyond the paper, on by default: among a task's policies of equal
+        local value, take the one that reaches its goal soonest, so that subtasks reach their
+        goals where only the root's goal pays (``False``: the paper's first-best choice, with
+        which a task whose local reward is 0 everywhere acts arbitrarily)
     :param stats_window_size: episodes averaged for ``rollout/ep_rew_mean``
     :param tensorboard_log: folder for TensorBoard logs (``None``: no logging)
     :param verbose: 0 silent, 1 training figures, 2 debug
@@ -81,7 +85,7 @@ class CSRL(TabularModelBased):
     :param _init_setup_model: build the model at construction (SB3's ``load`` passes False)
     """
 
-    format_version = 3  # saved as ``csrl_format_version``; 2: termination learned per landing value, 3: parent learning
+    format_version = 4  # saved as ``csrl_format_version``; 2: termination learned per landing value, 3: parent learning, 4: goal-directed reach
     min_format_version = 2
 
     def __init__(
@@ -109,6 +113,7 @@ class CSRL(TabularModelBased):
         hierarchy: Hierarchy | None = None,
         parent_learning: bool | str | None = None,
         parent_learning_kwargs: dict[str, Any] | None = None,
+        goal_directed: bool = True,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -143,6 +148,7 @@ class CSRL(TabularModelBased):
         self.smdp_m = smdp_m
         self.parent_learning = parent_learning
         self.parent_learning_kwargs = None if parent_learning_kwargs is None else dict(parent_learning_kwargs)
+        self.goal_directed = goal_directed
         if self.env is not None:
             hierarchy = hierarchy if hierarchy is not None else find_hierarchy(self.env)
             if hierarchy is None:
@@ -187,6 +193,7 @@ class CSRL(TabularModelBased):
             seed=self.seed, exploration=self.exploration, unknown_value=self.unknown_value,
             composite_planning=self.composite_planning, task_order=self.task_order, smdp_m=self.smdp_m,
             parent_learning=getattr(self, "parent_learning", None), parent_learning_kwargs=getattr(self, "parent_learning_kwargs", None),
+            goal_directed=getattr(self, "goal_directed", True),
         )
         for name in ("num_sim", "num_steps", "smdp_refresh", "max_smdp_states", "stuck_patience", "tol", "unknown_value"):
             setattr(self, name, getattr(self.core, name))  # as the core checked them: plain ints and floats (saved as JSON)
@@ -197,6 +204,9 @@ class CSRL(TabularModelBased):
         """The derived components and parents (:meth:`Hierarchy.describe`) and, with parent
         learning, the parents each factor uses beside Theorem 1's candidates."""
         text = self.hierarchy.describe()
+        directed = [name for name, node in self.core.nodes.items() if node.goal_directed]
+        directed += [name for name, sel in self.core.selections.items() if sel.goal_directed]
+        text += "\nGoal-directed ties (among equal local values, the soonest to the goal): " + (", ".join(directed) or "none")
         if self.core.parent_learning is not None:
             text += "\n" + self.core.describe_parents()
         return text

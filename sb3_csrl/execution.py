@@ -125,6 +125,9 @@ class CSRLCore:
     :param parent_learning: ``None`` / ``False`` (Theorem 1's parents), ``True`` or a method
         name: learn which of them each factor needs (:mod:`sb3_csrl.parents`)
     :param parent_learning_kwargs: its settings (:class:`sb3_csrl.parents.ParentLearning`)
+    :param goal_directed: among a task's policies of equal local value, take the one that
+        reaches its goal soonest (at every level: leaf tasks and task-selection SMDPs);
+        ``False`` keeps the paper's first-best choice (see :mod:`sb3_csrl.planning`)
     """
 
     def __init__(
@@ -151,8 +154,12 @@ class CSRLCore:
         smdp_m: int | None = None,
         parent_learning: bool | str | None = None,
         parent_learning_kwargs: dict[str, Any] | None = None,
+        goal_directed: bool = True,
     ) -> None:
         check_choice("planning", planning, PLANNINGS)
+        if not isinstance(goal_directed, (bool, np.bool_)):
+            raise ValueError(f"goal_directed must be True or False, got {goal_directed!r}")
+        self.goal_directed = bool(goal_directed)
         check_choice("task_selection", task_selection, TASK_SELECTIONS)
         check_choice("exploration", exploration, EXPLORATIONS)
         check_choice("composite_planning", composite_planning, COMPOSITE_PLANNING)
@@ -194,7 +201,12 @@ class CSRLCore:
             names = list(hierarchy.root)
         else:
             names = [name for name in hierarchy.executable_tasks() if not hierarchy.is_composite(name)]
-        self.nodes = {name: NodeModel(self.model, name, gamma, self.v_max, tol, self.learned_termination) for name in names}
+        # an unknown pair may reach a task's goal at once under R-MAX's optimism, not without it
+        self.reach_unknown = 1.0 if exploration == "rmax" else 0.0
+        self.nodes = {
+            name: NodeModel(self.model, name, gamma, self.v_max, tol, self.learned_termination, self.goal_directed, self.reach_unknown)
+            for name in names
+        }
         self.selections: dict[str, Any] = {}
         self.selector = None
         if planning == "hierarchical":
@@ -208,6 +220,13 @@ class CSRLCore:
                 if any(hierarchy.is_composite(n) for n in hierarchy.root):
                     raise ValueError("task_selection='input_sets' needs leaf tasks at the root; composite tasks need 'simulation'")
                 self.selector = InputSetSelection(hierarchy)
+        self._settings = dict(
+            planning=planning, tol=tol, num_sim=num_sim, num_steps=num_steps, smdp_refresh=smdp_refresh,
+            max_smdp_states=max_smdp_states, max_cache=max_cache, composite_planning=composite_planning,
+            task_order=task_order, goal_directed=self.goal_directed,
+        )
+        self._deployed: tuple[tuple[int, ...], CSRLCore] | None = None  # see deployed()
+        self._loads = 0  # bumped by load_state_dict
         self.stack: list[str] = []  # running tasks, from a root child down to a leaf task
         self._runs: list[TaskRun] = []  # one per running task
         self.stuck_patience = stuck_patience
@@ -357,6 +376,40 @@ class CSRLCore:
                 actions[rows] = self.nodes[name].greedy_actions(states[rows])
         return actions
 
+    # -- the deployment policy (predict(deterministic=True)): the model as learned, no optimism ----
+
+    DEPLOYED_SELECTION = {"simulation": "simulation", "random": "simulation", "smdp_rmax": "simulation", "fixed_order": "fixed_order", "input_sets": "input_sets"}
+    """Task selection of the deployment policy: by simulation on the learned model (Algorithms
+    2 and 3), whatever explored, except the orders a user gives (``fixed_order``, ``input_sets``)."""
+
+    def deployed(self) -> CSRLCore:
+        """The learner as it would plan without exploring: a frozen copy of the counts in
+        which every pair seen at least once is known with its empirical model (fewer than
+        ``m`` samples included) and a pair never seen leads to an absorbing state worth
+        :meth:`FactoredModel.pessimistic_value` (0 unless rewards below 0 were seen), so
+        that nothing depends on ``r_max``. Its greedy policy is the deployment policy; tasks
+        are selected as :data:`DEPLOYED_SELECTION` says. Built on first use and kept until
+        the learner observes again; the learner is not changed."""
+        key = (self.steps, self.model.version, self._loads)
+        if self._deployed is not None and self._deployed[0] == key:
+            return self._deployed[1]
+        twin = CSRLCore(
+            self.hierarchy, m=1, gamma=self.gamma, r_max=0.0, **self._settings,
+            task_selection=self.DEPLOYED_SELECTION[self.task_selection], stuck_patience=None, seed=self.base_seed,
+            exploration="epsilon_greedy", unknown_value=self.model.pessimistic_value(self.gamma), parent_learning=self.parent_learning,
+        )
+        twin.model.load_state_dict(self.model.state_dict())
+        twin.model.publish_empirical()
+        for node in twin.nodes.values():
+            node.rebuild()
+        twin.steps = self.steps
+        self._deployed = (key, twin)
+        return twin
+
+    def deployed_actions(self, states: np.ndarray) -> np.ndarray:
+        """The deployment policy's actions for feature vectors [N, n_features] (a query: see :meth:`deployed`)."""
+        return self.deployed().greedy_actions(states)
+
     def leaf_for(self, state: Sequence[int]) -> str | None:
         """The leaf task that task selection picks in ``state`` as the model stands, descending
         from the root (a query; ``None`` where no root task can start)."""
@@ -424,6 +477,7 @@ class CSRLCore:
         out = {f"model.{k}": th.from_numpy(np.ascontiguousarray(v)) for k, v in self.model.state_dict().items()}
         for name, node in self.nodes.items():
             out[f"values.{name}"] = th.from_numpy(node.values.copy())
+            out[f"reach.{name}"] = th.from_numpy(node.reach.copy())
             out[f"threshold.{name}"] = th.tensor(node.m_local)
             out[f"pending.{name}"] = th.from_numpy(node.pending_rows())
         names = self._stack_names()
@@ -457,8 +511,11 @@ class CSRLCore:
             if saved.shape != node.values.shape:
                 raise ValueError(f"saved values of node {name!r} have shape {saved.shape}, expected {node.values.shape}")
             node.values[:] = saved
+            if f"reach.{name}" in state:  # saved before goal-directed ties: rebuild's values stand
+                node.reach[:] = state[f"reach.{name}"].numpy()
             if f"pending.{name}" in state:
                 node.mark_pending(state[f"pending.{name}"].numpy())
+        self._loads += 1
         names = self._stack_names()
         self.stack = [names[i] for i in state["stack"].tolist()]
         if "runs.start" in state:

@@ -36,6 +36,11 @@ from sb3_csrl.conditions import (  # noqa: F401  (condition_features, condition_
     condition_mask,
     condition_satisfiable,
     condition_to_json,
+    PseudoReward,
+    check_pseudo_reward,
+    describe_pseudo_reward,
+    pseudo_reward_from_json,
+    pseudo_reward_to_json,
 )
 from sb3_csrl.errors import HierarchyError
 
@@ -55,6 +60,12 @@ class Task:
 
     ``goal=None`` is allowed for a task at the root only: it runs until the episode ends
     (the flat default, :meth:`Hierarchy.flat`, is one such task).
+
+    ``pseudo_reward`` (MAXQ's R~, Dietterich 2000) shapes the task's own policy: it is what
+    ending in a goal state is worth to the task (a number, or ``[(condition, value), ...]``
+    rules on the task's features, the first that holds). It never enters the rewards the
+    parent sees. Without one, a task is still goal-directed: among its policies of equal
+    local value it takes the one that reaches its goal soonest (see ``docs/algorithm.md``).
     """
 
     name: str
@@ -63,12 +74,16 @@ class Task:
     goal: Condition = None
     input: Condition = None
     children: Sequence[str] = ()
+    pseudo_reward: PseudoReward = None
 
     kind = "task"
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able description (see :meth:`Hierarchy.to_dict`)."""
-        return {**_node_dict(self), "goal": condition_to_json(self.goal), "input": condition_to_json(self.input)}
+        out = {**_node_dict(self), "goal": condition_to_json(self.goal), "input": condition_to_json(self.input)}
+        if self.pseudo_reward is not None:  # absent otherwise: older descriptions stay equal
+            out["pseudo_reward"] = pseudo_reward_to_json(self.pseudo_reward)
+        return out
 
 
 @dataclass
@@ -297,6 +312,9 @@ class Hierarchy(NamedSpaces):
                 for cond, what in ((node.goal, "goal"), (node.input, "input set")):
                     if cond is not None and condition_satisfiable(cond, self.features) is False:
                         raise HierarchyError(f"{where}: its {what} {cond!r} holds in no state")
+                node.pseudo_reward = check_pseudo_reward(node.pseudo_reward, where, self.features, list(node.features))
+                if node.pseudo_reward is not None and node.goal is None:
+                    raise HierarchyError(f"{where}: a pseudo-reward is paid on the task's goal states, but it has no goal")
         for node in self.nodes:
             if isinstance(node, Task) and node.goal is None and node.name not in self.root:
                 raise HierarchyError(
@@ -501,6 +519,10 @@ class Hierarchy(NamedSpaces):
         for a, aname in enumerate(self.actions):
             lines.append(f"  {aname:<12} <- {fs(self.reward_parent(a))}")
         lines.append(f"Parent-action pairs (sum of |D(Par(C_k, a))|): {self.n_parent_action_pairs()}")
+        shaped = [t for t in self.tasks if t.pseudo_reward is not None]
+        if shaped:
+            lines.append("Pseudo-rewards (what ending in a goal state is worth to the task itself):")
+            lines.extend(f"  {t.name:<12} {describe_pseudo_reward(t.pseudo_reward)}" for t in shaped)
         return "\n".join(lines)
 
     def merge_fragments(self) -> Hierarchy:
@@ -529,7 +551,7 @@ class Hierarchy(NamedSpaces):
         merged = []
         for node in self.nodes:
             if node.name in fragment_of:
-                merged.append(Task(node.name, node.features, [], goal=node.goal, input=node.input, children=[*node.children, fragment_of[node.name]]))
+                merged.append(Task(node.name, node.features, [], goal=node.goal, input=node.input, children=[*node.children, fragment_of[node.name]], pseudo_reward=node.pseudo_reward))
             else:
                 merged.append(node)
         return Hierarchy(self.features, self.actions, merged + nodes, self.root, self.r_max, self.goal, self.dbn)
@@ -609,6 +631,7 @@ class Hierarchy(NamedSpaces):
                         goal=condition_from_json(d["goal"], allow_callables, f"the goal of {where}"),
                         input=condition_from_json(d["input"], allow_callables, f"the input set of {where}"),
                         children=d["children"],
+                        pseudo_reward=pseudo_reward_from_json(d.get("pseudo_reward"), allow_callables, f"the pseudo-reward of {where}"),
                     )
                 )
             elif d["kind"] == "fragment":

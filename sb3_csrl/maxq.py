@@ -23,7 +23,18 @@ from typing import Any
 
 import numpy as np
 
-from sb3_csrl.conditions import Condition, check_condition, condition_from_json, condition_mask, condition_to_json
+from sb3_csrl.conditions import (
+    Condition,
+    PseudoReward,
+    check_condition,
+    check_pseudo_reward,
+    condition_from_json,
+    condition_mask,
+    condition_to_json,
+    describe_pseudo_reward,
+    pseudo_reward_from_json,
+    pseudo_reward_to_json,
+)
 from sb3_csrl.errors import HierarchyError
 from sb3_csrl.hierarchy import NamedSpaces, check_action_space, check_observation_space, read_json
 
@@ -40,19 +51,30 @@ class MaxQTask:
         its model and the models of its primitive children are over these only); ``None``:
         every feature. A child task's features must lie inside its parents', and ``T_i``
         must read only the task's own.
+    :param pseudo_reward: Dietterich's pseudo-reward ``R~`` on the task's terminal states (a
+        number, or ``[(condition, value), ...]`` rules on its features, the first that holds):
+        the task's policy maximizes its rewards plus ``R~`` where it exits, while the model it
+        hands its parent holds the real rewards only. ``None`` (R-MAXQ as Jong & Stone and the
+        CSRL paper ran it): the task is planned on the real rewards alone (recursive
+        optimality), so where they are 0 everywhere all its policies tie, the first child wins
+        and the task may never end; give such subtasks a pseudo-reward.
     """
 
     name: str
     children: Sequence[str]
     terminal: Condition = None
     features: Sequence[str] | None = None
+    pseudo_reward: PseudoReward = None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able description (see :meth:`MaxQHierarchy.to_dict`)."""
-        return {
+        out = {
             "name": self.name, "children": list(self.children), "terminal": condition_to_json(self.terminal),
             "features": None if self.features is None else list(self.features),
         }
+        if self.pseudo_reward is not None:  # absent otherwise: older descriptions stay equal
+            out["pseudo_reward"] = pseudo_reward_to_json(self.pseudo_reward)
+        return out
 
 
 @dataclass
@@ -173,6 +195,9 @@ class MaxQHierarchy(NamedSpaces):
                         f"(features: {list(self.features)})"
                     )
             check_condition(task.terminal, f"{where} terminal", self.features, self.task_features(task.name))
+            task.pseudo_reward = check_pseudo_reward(task.pseudo_reward, where, self.features, self.task_features(task.name))
+            if task.pseudo_reward is not None and task.terminal is None:
+                raise HierarchyError(f"{where}: a pseudo-reward is paid on the task's terminal states, but it has none (the root ends with the episode)")
         for task in self.tasks:
             for child in task.children:
                 if child in self._by_name:
@@ -234,6 +259,19 @@ class MaxQHierarchy(NamedSpaces):
         """Raise if the primitive actions disagree with a gymnasium action space."""
         check_action_space(self.actions, space, "the MAXQ hierarchy", "R-MAXQ")
 
+    def describe(self) -> str:
+        """Readable summary: each task (root first) with its features, children, termination
+        and pseudo-reward."""
+        lines = ["MAXQ tasks (root first):"]
+        for name in self._order:
+            task = self._by_name[name]
+            lines.append(f"  {name}  features {{{', '.join(self.task_features(name))}}}  children {list(task.children)}")
+            if task.terminal is not None:
+                lines.append(f"    terminal: {'<callable>' if callable(task.terminal) else condition_to_json(task.terminal)}")
+            if task.pseudo_reward is not None:
+                lines.append(f"    pseudo-reward: {describe_pseudo_reward(task.pseudo_reward)}")
+        return "\n".join(lines)
+
     # -- serialization -------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
@@ -264,7 +302,8 @@ class MaxQHierarchy(NamedSpaces):
             if not isinstance(d, Mapping) or "name" not in d or "children" not in d:
                 raise HierarchyError(f"task {i} of the MAXQ hierarchy description needs 'name' and 'children', got {d!r}")
             terminal = condition_from_json(d.get("terminal"), allow_callables, f"the termination of task {d['name']!r}")
-            tasks.append(MaxQTask(d["name"], d["children"], terminal, d.get("features")))
+            pseudo = pseudo_reward_from_json(d.get("pseudo_reward"), allow_callables, f"the pseudo-reward of task {d['name']!r}")
+            tasks.append(MaxQTask(d["name"], d["children"], terminal, d.get("features"), pseudo))
         return cls(data["features"], data["actions"], tasks, data.get("root", "root"), data.get("r_max"))
 
     @classmethod

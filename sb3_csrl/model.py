@@ -35,6 +35,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sb3_csrl import planning
+from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, condition_mask, mixed_radix
 from sb3_csrl.parents import FactorParents, FactorSource, ParentLearning, factor_source
 
@@ -197,6 +198,13 @@ class TransitionCounts(_Rows):
         self.n_known = int(self.known.sum())
         self.probs = np.where(self.known[:, None], self.probs, 0.0)
 
+    def republish(self) -> None:
+        """Publish every known row's empirical distribution as it stands (the deployment
+        model, :meth:`FactoredModel.snapshot`: no ``replan_delta`` lag)."""
+        self._refresh_all()
+        total = np.maximum(self.total, 1)[:, None]
+        self.probs = np.where(self.known[:, None], self.counts / total, 0.0)
+
 
 class RewardCounts(_Rows):
     """Reward and termination of one action, per value ``u`` of its reward features.
@@ -293,6 +301,24 @@ class RewardCounts(_Rows):
         self.known[:] = self.total >= self.m
         self.known[0] = False
         self.n_known = int(self.known.sum())
+
+    def republish(self) -> None:
+        """Publish every known row's empirical reward and termination as they stand (see
+        :meth:`TransitionCounts.republish`)."""
+        self._refresh_all()
+        total = np.maximum(self.total, 1)
+        self.mean_reward = np.where(self.known, self.reward_sum / total, 0.0)
+        self.done_prob = np.where(self.known, self.done_sum / total, 0.0)
+        seen = self.outcome_n > 0
+        self.outcome_published = seen & self.known[:, None]
+        self.outcome_prob = np.where(self.outcome_published, self.outcome_done / np.maximum(self.outcome_n, 1), 0.0)
+
+    def lowest_mean(self) -> float | None:
+        """The lowest mean reward of a row seen at least once (``None``: none seen)."""
+        seen = self.total[1 : len(self.row_of) + 1]
+        if not len(seen):
+            return None
+        return float((self.reward_sum[1 : len(self.row_of) + 1] / seen).min())
 
 
 class FactorUpdate(NamedTuple):
@@ -471,6 +497,22 @@ class FactoredModel:
                 out[f"parents.{k}.{a}.{name}"] = arr
         return out
 
+    def publish_empirical(self) -> None:
+        """Publish every row's empirical distribution, reward and termination as they stand,
+        every row seen ``m`` times being known (no ``replan_delta`` lag). The deployment model
+        (:meth:`sb3_csrl.execution.CSRLCore.deployed`) is a copy of the counts with ``m=1``
+        published so: every pair seen at least once is known with what it was seen to do."""
+        for table in [*self.transitions.values(), *self.rewards, *(t.counts for p in self.parents.values() for t in p.tests)]:
+            table.republish()
+        self.version += 1
+
+    def pessimistic_value(self, gamma: float) -> float:
+        """What a pair never seen is worth to the deployment policy: ``min(0, r) / (1 - gamma)``
+        with ``r`` the lowest mean reward seen (an absorbing state that pays the worst the data
+        show; 0 where no reward below 0 was seen). It never depends on ``r_max``."""
+        lows = [low for low in (table.lowest_mean() for table in self.rewards) if low is not None]
+        return min([0.0, *lows]) / (1.0 - gamma)
+
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         """Restore the counts of :meth:`state_dict`; every node must then be rebuilt."""
         saved_learning = any(n.startswith("parents.") for n in state)
@@ -498,12 +540,17 @@ class NodeModel:
 
     Theorem 1: ``P(F_i' | F_i, a)`` is the product over the components inside ``F_i`` of
     ``P(C_k' | Par(C_k, a), a)``. Any factor below the threshold sends ``(s, a)`` to the
-    fictitious absorbing state worth ``v_max``. Goal states are terminal (worth 0), and a
-    learned end of the episode takes its probability out of the row (see the module
-    docstring). ``name="root"`` gives the global model.
+    fictitious absorbing state worth ``v_max``. Goal states are terminal (worth the task's
+    pseudo-reward, 0 without one), and a learned end of the episode takes its probability
+    out of the row (see the module docstring). ``name="root"`` gives the global model.
+    ``goal_directed`` breaks ties in the local value toward the goal (:mod:`sb3_csrl.planning`),
+    an unknown pair reaching it with ``reach_unknown``.
     """
 
-    def __init__(self, model: FactoredModel, name: str, gamma: float, v_max: float, tol: float = 1e-10, learned_termination: bool = True) -> None:
+    def __init__(
+        self, model: FactoredModel, name: str, gamma: float, v_max: float, tol: float = 1e-10, learned_termination: bool = True,
+        goal_directed: bool = False, reach_unknown: float = 1.0,
+    ) -> None:
         h = model.hierarchy
         self.learned_termination = learned_termination  # False: the root goal says when episodes end
         self.m_local = model.m  # this node's threshold; raised when the node is stuck (see raise_threshold)
@@ -565,13 +612,21 @@ class NodeModel:
         self.has_goal = goal is not None  # a task without one runs until the episode ends
         columns = {h.feature_names[f]: digits[f] for f in self.features}
         self.terminal = condition_mask(goal, columns, self.n_states) if goal is not None else np.zeros(self.n_states, dtype=bool)
+        # what a goal state is worth to the task: its pseudo-reward (MAXQ's R~), 0 without one
+        pseudo = None if name == "root" else getattr(h.node(name), "pseudo_reward", None)
+        self.goal_value = np.where(self.terminal, pseudo_reward_values(pseudo, columns, self.n_states), 0.0)
+        # goal-directed ties (planning module docstring): only a task with a goal has one to reach
+        self.goal_directed = bool(goal_directed and self.has_goal)
+        self.slack, self.reach_slack = planning.goal_slacks(tol, gamma) if self.goal_directed else (planning.TIE, planning.TIE_REACH)
+        self.reach_unknown = float(reach_unknown)
         del digits
         S, A = self.n_states, len(self.actions)
         self.nxt = np.zeros((S, A, 1), dtype=np.int64)
         self.prob = np.zeros((S, A, 1), dtype=np.float64)
         self.reward = np.zeros((S, A), dtype=np.float64)
         self.known = np.zeros((S, A), dtype=bool)
-        self.values = np.where(self.terminal, 0.0, v_max)
+        self.values = np.where(self.terminal, self.goal_value, v_max)
+        self.reach = np.where(self.terminal, 1.0, self.reach_unknown)  # E[gamma^T] of reaching the goal
         self._dirty = np.zeros((len(self.actions), self.n_states), dtype=bool)  # rows to re-assemble
         self._has_dirty = False
         self.version = 0  # bumped by every re-plan, so caches of this node's policy can tell
@@ -708,7 +763,10 @@ class NodeModel:
 
     def task_model(self) -> planning.TaskModel:
         """This node's arrays as the planning and simulation kernels read them."""
-        return planning.TaskModel(self.nxt, self.prob, self.reward, self.known, self.terminal, self.gamma, self.v_max)
+        return planning.TaskModel(
+            self.nxt, self.prob, self.reward, self.known, self.terminal, self.gamma, self.v_max,
+            self.goal_directed, self.slack, self.reach_slack, self.reach_unknown,
+        )
 
     def _reset_links(self) -> None:
         """Empty predecessor lists (one linked list of incoming edges per state)."""
@@ -758,7 +816,7 @@ class NodeModel:
 
     def _solve(self, seeds: np.ndarray) -> None:
         self.backups += planning.propagate(
-            self.task_model(), self.links, self.values, seeds, self.tol, np.int64(1) << 60,
+            self.task_model(), self.links, self.values, self.reach, seeds, self.tol, np.int64(1) << 60,
         )
 
     def act(self, state: Sequence[int]) -> int:
@@ -767,7 +825,7 @@ class NodeModel:
         if self._has_dirty:
             self.plan()
         s = self.state_index(state)
-        j = planning.greedy_action(self.task_model(), self.values, s)
+        j = planning.greedy_action(self.task_model(), self.values, self.reach, s)
         return int(self.actions[j])
 
     def planned(self) -> NodeModel:
@@ -781,7 +839,7 @@ class NodeModel:
         if self._planned_copy is not None and self._planned_copy[0] == key:
             return self._planned_copy[1]
         view = copy.copy(self)
-        for name in ("nxt", "prob", "reward", "known", "values", "_dirty"):
+        for name in ("nxt", "prob", "reward", "known", "values", "reach", "_dirty"):
             setattr(view, name, getattr(self, name).copy())
         view.links = planning.Predecessors(*(array.copy() for array in self.links))
         view._planned_copy = None
@@ -795,11 +853,18 @@ class NodeModel:
         future = (node.prob[s] * node.values[node.nxt[s]]).sum(axis=-1)
         return np.where(node.known[s], node.reward[s] + self.gamma * future, self.v_max)
 
+    def reach_values(self, s: np.ndarray) -> np.ndarray:
+        """``E[gamma^T]`` of reaching the goal after each action [N, A] (goal-directed ties; a query)."""
+        node = self.planned()
+        future = (node.prob[s] * node.reach[node.nxt[s]]).sum(axis=-1)
+        return np.where(node.known[s], self.gamma * future, self.reach_unknown)
+
     def greedy_actions(self, states: np.ndarray) -> np.ndarray:
-        """Greedy primitive actions for feature vectors [N, n_features] (first best on ties)."""
-        q = self.q_values(self.state_indices(states))
-        best = q.max(axis=1, keepdims=True)
-        return self.actions[np.argmax(q >= best - planning.TIE, axis=1)]
+        """Greedy primitive actions for feature vectors [N, n_features] (first best on ties,
+        goal-directed ties as :func:`sb3_csrl.planning.greedy_action`)."""
+        s = self.state_indices(states)
+        reach = self.reach_values(s) if self.goal_directed else np.zeros((len(s), len(self.actions)))
+        return self.actions[planning.greedy_choice(self.q_values(s), reach, self.task_model())]
 
     def is_terminal(self, state: Sequence[int]) -> bool:
         """Whether a full feature vector is one of the node's goal states."""

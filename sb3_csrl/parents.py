@@ -107,7 +107,10 @@ class ParentLearning:
     @classmethod
     def resolve(cls, parent_learning: bool | str | None, kwargs: Mapping[str, Any] | None = None) -> ParentLearning | None:
         """The settings for ``CSRL(parent_learning=..., parent_learning_kwargs=...)``: ``None``
-        or ``False`` is off, ``True`` the recommended method, a string names one."""
+        or ``False`` is off, ``True`` the recommended method, a string names one (settings
+        already resolved pass through)."""
+        if isinstance(parent_learning, ParentLearning) and not kwargs:
+            return parent_learning
         if parent_learning is None or parent_learning is False:
             if kwargs:
                 raise ValueError("parent_learning_kwargs were given but parent_learning is off: pass parent_learning=True")

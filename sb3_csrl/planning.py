@@ -9,7 +9,20 @@ A node model is stored as dense per-(state, action) arrays with a small fixed br
 - ``reward[s, a]`` the learned mean reward,
 - ``known[s, a]``: every factor of ``(s, a)`` reached the threshold m; an unknown pair moves
   to the fictitious absorbing state, so ``Q(s, a) = v_max = R_max / (1 - gamma)`` (R-MAX),
-- ``terminal[s]``: goal states of the node, worth 0.
+- ``terminal[s]``: goal states of the node, worth their pseudo-reward (0 unless the task
+  gives one, :class:`sb3_csrl.Task`).
+
+**Goal-directed ties** (beyond the paper). A task is planned on its local reward (recursive
+optimality). Where that reward does not pull toward the goal (rewards only at the root's
+goal, no step cost), every policy of the task has the same value and the greedy choice is
+arbitrary. With ``goal_directed`` the choice is lexicographic: first the local value, then,
+among the actions whose value is within ``slack`` of the best, the one that reaches the
+task's goal soonest: ``reach[s] = max E[gamma ** T]`` over those actions, ``T`` the steps until
+a goal state is reached with the episode going on (``reach = 1`` at the goal; an unknown pair
+has ``reach_unknown``, 1 under R-MAX's optimism). It is the limit of a goal bonus that tends
+to 0: it never trades local reward for speed, it only decides what the local reward leaves
+open. ``slack`` is twice the error value iteration leaves in the values
+(``tol / (1 - gamma)``): actions tied in the exact values are tied in the computed ones.
 
 Value iteration is asynchronous (Gauss-Seidel with a work queue): when some rows of the
 model change, only their states are re-evaluated, and a state whose value moved by more
@@ -32,6 +45,9 @@ from numba import njit
 TIE = 1e-7
 """Q values closer than this count as tied; the first such action is taken everywhere."""
 
+TIE_REACH = 1e-9
+"""Reach values (goal-directed ties) closer than this count as tied."""
+
 
 class TaskModel(NamedTuple):
     """A node's learned model as the kernels read it (Theorem 1's product, assembled by
@@ -44,6 +60,17 @@ class TaskModel(NamedTuple):
     terminal: np.ndarray  # bool [S] the node's goal states
     gamma: float
     v_max: float  # the fictitious state's value
+    goal_directed: bool = False  # break ties in the local value toward the goal (see the module docstring)
+    slack: float = TIE  # local values closer than this to the best count as tied
+    reach_slack: float = TIE_REACH  # reach values closer than this count as tied
+    reach_unknown: float = 1.0  # reach of an unknown pair (1: R-MAX's optimism, 0: none)
+
+
+def goal_slacks(tol: float, gamma: float) -> tuple[float, float]:
+    """``(slack, reach_slack)`` of goal-directed ties: twice the error that :func:`propagate`
+    may leave in the values (``tol / (1 - gamma)``) and in the reach values (``tol``, since
+    reach is propagated to ``tol * (1 - gamma)``), never below :data:`TIE`, :data:`TIE_REACH`."""
+    return max(TIE, 2.0 * tol / (1.0 - gamma)), max(TIE_REACH, 2.0 * tol)
 
 
 class Predecessors(NamedTuple):
@@ -79,16 +106,45 @@ def q_value(model, values, s, a):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def greedy_action(model, values, s):  # pragma: no cover - compiled
+def reach_value(model, reach, s, a):  # pragma: no cover - compiled
+    """``E[gamma ** T]`` of reaching the goal after action ``a`` in ``s`` (goal-directed ties)."""
+    if not model.known[s, a]:
+        return model.reach_unknown
+    total = 0.0
+    for j in range(model.nxt.shape[2]):
+        p = model.prob[s, a, j]
+        if p > 0.0:
+            total += p * reach[model.nxt[s, a, j]]
+    return model.gamma * total
+
+
+@njit(cache=True)
+def greedy_action(model, values, reach, s):  # pragma: no cover - compiled
     """The greedy action at state ``s``: ``pi_i(s)`` of Algorithm 1, line 24 (and Algorithm 3,
-    line 5); first best on ties, so runs are reproducible."""
+    line 5); first best on ties, so runs are reproducible. Goal-directed: the first action of
+    the best reach among those within ``slack`` of the best value (see the module docstring)."""
     n_actions = model.nxt.shape[1]
     q = np.empty(n_actions)
+    best = -np.inf
     for a in range(n_actions):
         q[a] = q_value(model, values, s, a)
-    best = q.max()
+        if q[a] > best:
+            best = q[a]
+    if not model.goal_directed:
+        for a in range(n_actions):
+            if q[a] >= best - TIE:
+                return a
+        return 0
+    best_reach = -1.0
     for a in range(n_actions):
-        if q[a] >= best - TIE:
+        if q[a] >= best - model.slack:
+            q[a] = reach_value(model, reach, s, a)  # the slot now holds the reach of an eligible action
+            if q[a] > best_reach:
+                best_reach = q[a]
+        else:
+            q[a] = -1.0  # not eligible
+    for a in range(n_actions):
+        if q[a] >= best_reach - model.reach_slack:
             return a
     return 0
 
@@ -125,15 +181,18 @@ def relink(model, links, states, a):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def propagate(model, links, values, seeds, tol, max_backups):  # pragma: no cover - compiled
+def propagate(model, links, values, reach, seeds, tol, max_backups):  # pragma: no cover - compiled
     """Algorithm 1, line 23 (solve the task's model): asynchronous value iteration from the
-    states in ``seeds``; updates ``values`` in place.
+    states in ``seeds``; updates ``values`` (and, goal-directed, ``reach``) in place.
 
-    A state whose value moves by more than ``tol`` queues its predecessors. Returns the
-    number of Bellman backups (``max_backups`` bounds the work).
+    A state whose value moves by more than ``tol`` (or its reach by more than ``tol * (1 -
+    gamma)``, so that reach keeps the precision its ties need) queues its predecessors.
+    Returns the number of Bellman backups (``max_backups`` bounds the work).
     """
     n_states = values.shape[0]
     row_edges = model.nxt.shape[1] * model.nxt.shape[2]
+    tol_reach = tol * (1.0 - model.gamma)
+    q = np.empty(model.nxt.shape[1])
     queue = np.empty(n_states, dtype=np.int64)  # ring buffer; each state at most once in the queue
     queued = np.zeros(n_states, dtype=np.bool_)
     head_pos = 0
@@ -154,12 +213,21 @@ def propagate(model, links, values, seeds, tol, max_backups):  # pragma: no cove
             continue
         best = -np.inf
         for a in range(model.nxt.shape[1]):
-            q = q_value(model, values, s, a)
-            if q > best:
-                best = q
+            q[a] = q_value(model, values, s, a)
+            if q[a] > best:
+                best = q[a]
+        best_reach = 0.0
+        if model.goal_directed:  # the best reach among the actions within slack of the best value
+            best_reach = -1.0
+            for a in range(model.nxt.shape[1]):
+                if q[a] >= best - model.slack:
+                    r = reach_value(model, reach, s, a)
+                    if r > best_reach:
+                        best_reach = r
         backups += 1
-        if abs(best - values[s]) > tol:
+        if abs(best - values[s]) > tol or (model.goal_directed and abs(best_reach - reach[s]) > tol_reach):
             values[s] = best
+            reach[s] = best_reach
             e = links.head[s]
             while e >= 0:
                 p = e // row_edges
@@ -169,3 +237,15 @@ def propagate(model, links, values, seeds, tol, max_backups):  # pragma: no cove
                     size += 1
                 e = links.edge_next[e]
     return backups
+
+
+def greedy_choice(q: np.ndarray, reach_q: np.ndarray, model: TaskModel) -> np.ndarray:
+    """Vectorized :func:`greedy_action` over Q values ``q`` [N, A] and their reach values
+    ``reach_q`` [N, A] (the query path): the column of the action each row takes."""
+    best = q.max(axis=1, keepdims=True)
+    if not model.goal_directed:
+        return np.argmax(q >= best - TIE, axis=1)
+    eligible = q >= best - model.slack
+    reach_q = np.where(eligible, reach_q, -1.0)
+    best_reach = reach_q.max(axis=1, keepdims=True)
+    return np.argmax(eligible & (reach_q >= best_reach - model.reach_slack), axis=1)

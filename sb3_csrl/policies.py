@@ -41,11 +41,16 @@ def feature_rows(observation: Any, hierarchy: Any, space: spaces.Space, what: st
 
 
 class TabularPolicy(BasePolicy):
-    """Greedy actions of a tabular CSRL core; holds no trainable parameters.
+    """Greedy actions of a tabular model-based core; holds no trainable parameters.
 
     ``predict`` takes one feature vector or a batch ``[N, n_features]`` (an int for a
-    one-feature ``Discrete`` space) and returns the greedy action of the task that the
-    hierarchy selects in each state.
+    one-feature ``Discrete`` space). With ``deterministic=True`` (what ``evaluate_policy``,
+    ``EvalCallback`` and rl-zoo's ``enjoy`` ask for) it returns the *deployment policy*: greedy
+    in the model as learned, pairs never seen pessimistic, no R-MAX optimism
+    (``core.deployed_actions``), as SB3's DQN returns its greedy, non-exploring policy there.
+    With ``deterministic=False`` it returns the policy ``learn`` acts with, R-MAX's optimistic
+    greedy one (``core.greedy_actions``, without epsilon-greedy's random draws: a query draws
+    nothing).
     """
 
     def __init__(self, observation_space: spaces.Space, action_space: spaces.Space, core: Any) -> None:
@@ -56,14 +61,18 @@ class TabularPolicy(BasePolicy):
         return feature_rows(observation, self.core.hierarchy, self.observation_space)
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False) -> tuple[np.ndarray, Any]:
-        """Greedy action(s) for one observation or a batch (see :meth:`CSRLCore.greedy_actions`)."""
+        """Action(s) for one observation or a batch: the deployment policy if ``deterministic``,
+        else the exploring one (see the class docstring)."""
         states, single = self._features(observation)
-        actions = self.core.greedy_actions(states)
+        actions = self._actions(states, deterministic)
         return (actions[0] if single else actions), state
+
+    def _actions(self, states: np.ndarray, deterministic: bool) -> np.ndarray:
+        return self.core.deployed_actions(states) if deterministic else self.core.greedy_actions(states)
 
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
         states, _ = self._features(observation.cpu().numpy())
-        return th.as_tensor(self.core.greedy_actions(states))
+        return th.as_tensor(self._actions(states, deterministic))
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         return {"observation_space": self.observation_space, "action_space": self.action_space}

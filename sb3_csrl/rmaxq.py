@@ -73,6 +73,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_csrl.common import TabularModelBased, check_positive_float, check_positive_int, resolve_r_max
+from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import HierarchyError
 from sb3_csrl.maxq import MaxQHierarchy
 from sb3_csrl.model import optimistic_value
@@ -228,9 +229,10 @@ class RMAXQCore:
 
     def __init__(
         self, hierarchy: MaxQHierarchy, m: int, gamma: float, r_max: float, tol: float = 1e-6, max_sweeps: int = 100,
-        seed: int | None = None, state_abstraction: bool = True,
+        seed: int | None = None, state_abstraction: bool = True, unknown_value: float | None = None,
     ) -> None:
         self.hierarchy = hierarchy
+        self.r_max = r_max
         self.state_abstraction = state_abstraction
         self.nvec = hierarchy.nvec
         n_states = 1
@@ -244,7 +246,8 @@ class RMAXQCore:
         self.n_states = n_states
         self._nvec_list = [int(n) for n in self.nvec.tolist()]
         self.gamma, self.m, self.tol, self.max_sweeps = gamma, m, tol, max_sweeps
-        self.v_max = optimistic_value(r_max, gamma)
+        # an unknown pair's value: R-MAX's optimism, or what the deployment copy gives it (see deployed())
+        self.v_max = optimistic_value(r_max, gamma) if unknown_value is None else float(unknown_value)
         self.order = hierarchy.task_names  # root first; every task before its child tasks
         # Each task's states: its relevant features (all of them without state abstraction).
         names = hierarchy.feature_names
@@ -270,6 +273,12 @@ class RMAXQCore:
         self.exits: dict[str, dict[int, tuple[tuple[int, ...], tuple[float, ...]]]] = {t: {} for t in self.order}
         self.block_of: dict[str, dict[int, int]] = {t: {} for t in self.order}
         self.warm: dict[str, dict[int, float]] = {t: {} for t in self.order}
+        # Dietterich's pseudo-rewards: a task with one is planned on its rewards plus R~ at its
+        # exits, and keeps those values (pvalue) apart from the model it hands its parents (value)
+        self.pseudo = {t: hierarchy.task(t).pseudo_reward for t in self.order if hierarchy.task(t).pseudo_reward is not None}
+        self.pvalue: dict[str, dict[int, float]] = {t: {} for t in self.pseudo}
+        self._deployed: tuple[tuple[int, int], RMAXQCore] | None = None
+        self._loads = 0
         self.blocks: dict[int, tuple[str, list[int]]] = {}
         self.dependents: dict[int, set[int]] = {}  # block -> the blocks whose models read it
         self._next_block = 0
@@ -372,6 +381,28 @@ class RMAXQCore:
                     pending.setdefault(self.children[task][j], []).append(sel)
         self.planning_time += time.perf_counter() - start
         return out
+
+    def deployed(self) -> RMAXQCore:
+        """The deployment policy's core: a copy of the counts in which every pair seen at least
+        once is known with its empirical model and a pair never seen is worth
+        ``min(0, lowest mean reward seen) / (1 - gamma)`` instead of ``V_max`` (no optimism,
+        nothing depends on ``r_max``). Kept until the learner observes again; the learner is
+        not changed."""
+        key = (self.steps, self._loads)
+        if self._deployed is not None and self._deployed[0] == key:
+            return self._deployed[1]
+        means = [models.reward_sum[k] / n for models in self.models.values() for k, n in models.visits.items()]
+        twin = RMAXQCore(
+            self.hierarchy, 1, self.gamma, self.r_max, self.tol, self.max_sweeps, state_abstraction=self.state_abstraction,
+            unknown_value=min([0.0, *means]) / (1.0 - self.gamma),
+        )
+        twin.load_state_dict(self.state_dict())
+        self._deployed = (key, twin)
+        return twin
+
+    def deployed_actions(self, states: np.ndarray) -> np.ndarray:
+        """The deployment policy's actions for feature vectors [N, n_features] (a query: see :meth:`deployed`)."""
+        return self.deployed().greedy_actions(states)
 
     # -- composite models ----------------------------------------------------------------
 
@@ -516,6 +547,13 @@ class RMAXQCore:
             M = sp.csr_matrix((t_p, (t_row, cols)), shape=(n * k, width))
             M_v = M[:, : n + nb].tocsr()
         V_B = np.array([self.value[task][x] for x in bstates], dtype=np.float64)
+        R_model = R  # the rewards of the model handed up (a pseudo-reward never enters it)
+        if task in self.pseudo:  # the policy is chosen on R + R~ at the exits, from the boundary's pseudo-values
+            exits_flat = np.fromiter(exit_of, dtype=np.int64, count=nt)  # in column order
+            space = self.space[task]
+            bonus = pseudo_reward_values(self.pseudo[task], self.hierarchy.columns(space.embed(exits_flat)), nt)
+            R = R + np.asarray(M[:, n + nb :] @ bonus).reshape(-1)
+            V_B_model, V_B = V_B, np.array([self.pvalue[task][x] for x in bstates], dtype=np.float64)
         warm = self.warm[task]
         V = np.array([warm.get(s, 0.0) for s in states], dtype=np.float64)
         ext = np.concatenate([V, V_B])
@@ -550,8 +588,14 @@ class RMAXQCore:
         if not np.array_equal(final, policy):
             policy = final
             solve, P_pi, V = self._evaluate(R, M, n, nb, k, policy, V_B, dense)
+        pseudo_values = None
+        if task in self.pseudo:  # the values handed up: the chosen policy on the real rewards
+            pseudo_values = V
+            solve, P_pi, V = self._evaluate(R_model, M, n, nb, k, policy, V_B_model, dense)
         exit_rows = self._exit_distributions(task, solve, P_pi, n, nb, bstates, list(exit_of), dense)
         self._cache(task, states, V, policy, exit_rows, t_row // k, cols, n, nb, bstates, n_sources, [(row // k, c, x) for row, c, x in rec["uses"]])
+        if pseudo_values is not None:
+            self.pvalue[task].update(zip(states, pseudo_values.tolist()))
         self.solves += 1
 
     @staticmethod
@@ -659,8 +703,11 @@ class RMAXQCore:
             value, choice, exits, block_of, warm = (
                 self.value[task], self.choice[task], self.exits[task], self.block_of[task], self.warm[task]
             )
+            pvalue = self.pvalue.get(task)
             for s in members:
-                warm[s] = value.pop(s)
+                warm[s] = value.pop(s) if pvalue is None else pvalue.pop(s)  # what value iteration iterates
+                if pvalue is not None:
+                    value.pop(s)
                 del choice[s], exits[s], block_of[s]
             stack.extend(self.dependents.pop(bid, ()))
 
@@ -713,6 +760,9 @@ class RMAXQCore:
         for task in self.order:
             self.value[task].clear(), self.choice[task].clear(), self.exits[task].clear()
             self.block_of[task].clear(), self.warm[task].clear()
+            if task in self.pvalue:
+                self.pvalue[task].clear()
+        self._loads += 1
         self.blocks.clear()
         self.dependents.clear()
 

@@ -80,6 +80,7 @@ class NodeArrays(NamedTuple):
     actions: np.ndarray  # [A_i] the node's primitive actions
     model: TaskModel  # the node's learned model, goal states terminal
     values: np.ndarray  # [S_i] its planned values
+    reach: np.ndarray  # [S_i] their reach of the goal (goal-directed ties)
     in_task: np.ndarray  # [K] components inside the task's features
 
 
@@ -287,7 +288,7 @@ def simulate_task(
     )
     in_task = np.zeros(packed.n_components, dtype=np.bool_)
     in_task[[c.index for c in node.components]] = True
-    arrays = NodeArrays(np.array(node.features, dtype=np.int64), node.strides, node.actions, node.task_model(), node.values, in_task)
+    arrays = NodeArrays(np.array(node.features, dtype=np.int64), node.strides, node.actions, node.task_model(), node.values, node.reach, in_task)
     status, n_done = _simulate(
         np.asarray(state, dtype=np.int64), num_sim, num_steps, gamma, seed, learned_termination,
         not node.has_goal, node.m_local, packed.model.m, root, arrays, out,
@@ -390,7 +391,7 @@ def _simulate(start, num_sim, num_steps, gamma, seed, learned_termination, until
         finished = False
         while steps < num_steps:
             # line 5: the task's greedy action (first best on ties, as everywhere) and its reward
-            j = greedy_action(node.model, node.values, _node_state(node, s))
+            j = greedy_action(node.model, node.values, node.reach, _node_state(node, s))
             a = node.actions[j]
             r_row = _reward_row(root, a, s)
             if r_row < 0 or root.r_total[r_row] < m_task:

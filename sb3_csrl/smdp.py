@@ -27,8 +27,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, Task, condition_mask
 from sb3_csrl.model import FactoredModel, NodeModel
+from sb3_csrl.planning import goal_slacks
 from sb3_csrl.simulation import PackedRootModel, TaskOutcome, simulate_task
 
 _NO_WEIGHTS = np.zeros(0)
@@ -60,6 +62,8 @@ class Learner(Protocol):
     task_selection: str
     task_order: Any
     smdp_m: int
+    goal_directed: bool
+    reach_unknown: float
 
 
 VISIT_FACTOR = 200
@@ -84,25 +88,21 @@ class SMDP:
         self.edge_weight: list[float] = []
         self.frontier: list[int] = []
         self.q = np.zeros(0)  # per row, set by TaskSelection.solve
+        self.top = np.zeros(0, dtype=bool)  # per row: a greedy choice of its state (set by solve)
 
     def greedy_at(self, s_idx: int) -> int | None:
-        """The child with the highest Q at state ``s_idx`` (first best on ties)."""
+        """The greedy child at state ``s_idx`` (first best on ties; goal-directed ties: see
+        :meth:`TaskSelection.solve`)."""
         row_state = np.asarray(self.row_state)
-        rows = np.flatnonzero(row_state == s_idx)
+        rows = np.flatnonzero((row_state == s_idx) & self.top)
         if len(rows) == 0:
             return None
-        return self.row_child[int(rows[np.flatnonzero(self.q[rows] >= self.q[rows].max() - 1e-9)[0]])]
+        return self.row_child[int(rows[0])]
 
     def greedy(self) -> dict[int, int]:
         """State index -> greedy child, for every expanded state."""
-        row_state = np.asarray(self.row_state, dtype=np.int64)
-        if len(row_state) == 0:
-            return {}
-        starts = np.flatnonzero(np.r_[True, row_state[1:] != row_state[:-1]])
-        best = np.maximum.reduceat(self.q, starts)
-        top = self.q >= np.repeat(best, np.diff(np.r_[starts, len(row_state)])) - 1e-9
         policy: dict[int, int] = {}
-        for row in np.flatnonzero(top).tolist():
+        for row in np.flatnonzero(self.top).tolist():
             policy.setdefault(self.row_state[row], self.row_child[row])
         return policy
 
@@ -220,6 +220,11 @@ class TaskSelection:
         self._outcomes = OutcomeCache()
         self._masks: dict[tuple[int, ...], tuple[np.ndarray, bool]] = {}  # state -> (applicable, finished)
         self._values: dict[tuple[int, ...], float] = {}  # the SMDP's values, kept across calls
+        self._reach: dict[tuple[int, ...], float] = {}  # and their reach of the parent's goal
+        # goal-directed ties (sb3_csrl.planning) where the parent has a goal to reach
+        self.goal_directed = bool(core.goal_directed and self.goal is not None)
+        self.slack, self.reach_slack = goal_slacks(core.tol, core.gamma) if self.goal_directed else (1e-9, 1e-9)
+        self.pseudo_reward = None if parent == "root" else h.node(parent).pseudo_reward
         self._stamp_checked = CacheStamp()
         self._epoch = 0  # bumped whenever cached outcomes are dropped
         self._features = [np.array(h.node_features(c.name), dtype=np.int64) for c in self.children]
@@ -287,6 +292,7 @@ class TaskSelection:
             self._epoch += 1
             self._outcomes.clear()
             self._values.clear()
+            self._reach.clear()
         elif pending == "failed":
             self._epoch += self._outcomes.drop_failed()
         self._stamp_checked = stamp
@@ -530,25 +536,42 @@ class TaskSelection:
 
     def solve(self, smdp: SMDP, query: bool = False) -> np.ndarray:
         """SMDP value iteration: Q(s, i) = R(s, i) + E[gamma^tau V(s')]; failed pairs are worth
-        v_max, states without rows (the SMDP ends there) 0, frontier states keep the value an
-        earlier solution gave them. Sets ``smdp.q`` and returns the state values; the learner
-        keeps them as the next solution's warm start, a query does not."""
+        v_max, states without rows (the SMDP ends there) 0 (the parent's pseudo-reward at its
+        goal), frontier states keep the value an earlier solution gave them. Goal-directed
+        ties as in :mod:`sb3_csrl.planning`: the reach of the parent's goal,
+        ``E[gamma^tau reach(s')]`` (1 at the goal, 0 where the SMDP ends elsewhere or the episode
+        ends), decides among the children within ``slack`` of the best Q. Sets ``smdp.q`` and
+        ``smdp.top`` (the greedy rows) and returns the state values; the learner keeps them
+        (and the reach) as the next solution's warm start, a query does not."""
         core = self.core
         order = list(smdp.index)
         n = len(order)
         values = np.zeros(n)
+        reach = np.zeros(n)
         fixed = np.zeros(n, dtype=bool)
         fixed[smdp.frontier] = True
         for k, st in enumerate(order):
             v = self._values.get(st)
             if v is not None:
                 values[k] = v  # warm start (and the frontier's value)
+                reach[k] = self._reach.get(st, 0.0)
         row_state = np.asarray(smdp.row_state, dtype=np.int64)
         ends = ~fixed
         ends[row_state] = False
         values[ends] = 0.0  # no applicable child, or the parent's goal: the SMDP ends there
+        reach[ends] = 0.0
+        if self.goal_directed or self.pseudo_reward is not None:
+            end_states = [order[k] for k in np.flatnonzero(ends).tolist()]
+            at_goal = np.zeros(n, dtype=bool)
+            at_goal[np.flatnonzero(ends)] = [m[1] for m in self._prefetch_masks(end_states)]
+            reach[at_goal] = 1.0
+            if self.pseudo_reward is not None and at_goal.any():
+                states = np.asarray([order[k] for k in np.flatnonzero(at_goal).tolist()], dtype=np.int64)
+                h = core.hierarchy
+                values[at_goal] = pseudo_reward_values(self.pseudo_reward, h.columns(states), len(states))
         if len(row_state) == 0:
             smdp.q = np.zeros(0)
+            smdp.top = np.zeros(0, dtype=bool)
             return values
         row_const = np.asarray(smdp.row_const)
         failed = np.asarray(smdp.row_failed, dtype=bool)
@@ -558,6 +581,9 @@ class TaskSelection:
         # rows are grouped by state, in state order: a state's value is a reduceat over its rows
         starts = np.flatnonzero(np.r_[True, row_state[1:] != row_state[:-1]])
         owners = row_state[starts]
+        counts = np.diff(np.r_[starts, len(row_state)])
+        tol_reach = core.tol * (1.0 - core.gamma)
+        reach_unknown = core.reach_unknown
         q = row_const.copy()
         for _ in range(10_000):
             q = row_const + np.bincount(edge_row, weights=edge_weight * values[edge_target], minlength=len(row_state))
@@ -569,11 +595,29 @@ class TaskSelection:
                 break
             values = new
         smdp.q = q
+        best = np.repeat(np.maximum.reduceat(q, starts), counts)
+        if self.goal_directed:  # then the reach, among the children within slack of the best Q
+            eligible = q >= best - self.slack
+            for _ in range(10_000):
+                q_reach = np.bincount(edge_row, weights=edge_weight * reach[edge_target], minlength=len(row_state))
+                q_reach[failed] = reach_unknown
+                masked = np.where(eligible, q_reach, -1.0)
+                new = reach.copy()
+                new[owners] = np.maximum.reduceat(masked, starts)
+                if np.max(np.abs(new - reach)) < tol_reach:
+                    reach = new
+                    break
+                reach = new
+            smdp.top = eligible & (masked >= np.repeat(np.maximum.reduceat(masked, starts), counts) - self.reach_slack)
+        else:
+            smdp.top = q >= best - 1e-9
         if not query:
             if len(self._values) > core.max_cache:
                 self._values.clear()
+                self._reach.clear()
             for k in np.flatnonzero(~fixed).tolist():
                 self._values[order[k]] = float(values[k])
+                self._reach[order[k]] = float(reach[k])
         return values
 
     def _stamp(self) -> tuple[int, ...]:

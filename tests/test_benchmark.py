@@ -114,7 +114,11 @@ def test_every_suite_makes_its_specs():
     """Every suite's grid can be built (without running it), with the budgets it documents."""
     from sb3_csrl.benchmark.suites import zoo_settings
 
-    assert {name: len(s.envs) for name, s in SUITES.items()} == {"fig6": 1, "fig7": 1, "fig8": 1, "scale": 8, "deep": 2, "toytext": 1, "memory": 1}
+    assert {name: len(s.envs) for name, s in SUITES.items()} == {"fig6": 1, "fig7": 1, "fig8": 1, "sparse": 5, "scale": 8, "deep": 2, "toytext": 1, "memory": 1}
+    sparse = {(s.env, s.algorithm): s for s in SUITES["sparse"].specs(1, None, None, ["csrl", "csrl_paper"])}
+    assert sparse["HouseholdSparse", "csrl"].episodes == 200 and sparse["PickupPlaceSparse", "csrl"].env_kwargs == {"sparse": True}
+    assert sparse["PickupPlace", "csrl_paper"].settings == {"goal_directed": False}
+    assert SUITES["fig6"].algorithms["factored_rmax"].settings == {"task_selection": "random"}  # through the tasks, as the paper ran it
     settings, n_envs = zoo_settings("ppo", "CSRL/PickupPlace-v0")
     assert n_envs == 8 and settings["policy"] == "MlpPolicy" and "n_timesteps" not in settings
     settings, n_envs = zoo_settings("dqn", "Taxi-v4")

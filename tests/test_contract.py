@@ -37,12 +37,17 @@ def trained(request):
     return request.param(ENV_ID, seed=1).learn(3_000)
 
 
-def test_predict_one_state_and_a_batch(trained):
+@pytest.mark.parametrize("deterministic", [True, False], ids=["deployed", "exploring"])
+def test_predict_one_state_and_a_batch(trained, deterministic):
     states = all_states()
-    batch, state = trained.predict(states[:50], deterministic=True)
+    batch, state = trained.predict(states[:50], deterministic=deterministic)
     assert batch.shape == (50,) and state is None and trained.action_space.contains(int(batch[0]))
-    single, _ = trained.predict(states[7], deterministic=True)
+    single, _ = trained.predict(states[7], deterministic=deterministic)
     assert np.ndim(single) == 0 and single == batch[7]
+    if deterministic:
+        np.testing.assert_array_equal(batch, trained.deployed_actions(states[:50]))
+    else:
+        np.testing.assert_array_equal(batch, trained.greedy_actions(states[:50]))
     with pytest.raises(ValueError, match="shape"):
         trained.predict(np.zeros(3, dtype=np.int64))
     with pytest.raises(ValueError, match="'object'"):
@@ -53,6 +58,7 @@ def test_predict_changes_nothing_the_learner_keeps(trained):
     before = learned_state(trained)
     rng = trained.rng.bit_generator.state
     trained.predict(all_states(), deterministic=True)
+    trained.predict(all_states(), deterministic=False)
     assert_same_state(learned_state(trained), before)
     assert trained.rng.bit_generator.state == rng
 

@@ -17,7 +17,9 @@ from csrl_envs.pickup_place_n import (
     DIST,
     optimal_mean_return,
     optimal_return,
+    optimal_discounted_return,
     optimal_return_by_orders,
+    transition,
     sample_start_states,
 )
 
@@ -372,10 +374,10 @@ def test_optimal_return_n1_matches_one_object_exact_model():
     assert optimal_return([[5, Y, DELIVERED, R]]).tolist() == [0.0]
 
 
-def _reachable_values(env: PickupPlaceNEnv, start: np.ndarray) -> dict[tuple[int, ...], float]:
-    """Optimal values of every state reachable from ``start``, by a lazy BFS over ``env.step`` and value iteration."""
+def _reachable_tables(env: PickupPlaceNEnv, start: np.ndarray):
+    """Every state reachable from ``start`` (BFS over ``env.step``) and its transition table."""
     index = {tuple(start.tolist()): 0}
-    frontier, rows = [start], []
+    frontier, rows = [start], {}
     while frontier:
         s = frontier.pop()
         row = []
@@ -387,19 +389,21 @@ def _reachable_values(env: PickupPlaceNEnv, start: np.ndarray) -> dict[tuple[int
                 index[key] = len(index)
                 frontier.append(obs)
             row.append((index[key], reward, terminated))
-        rows.append((index[tuple(s.tolist())], row))
-    n_states, n_actions = len(index), env.action_space.n
-    next_state = np.zeros((n_states, n_actions), dtype=np.int64)
-    reward = np.zeros((n_states, n_actions))
-    terminated = np.zeros((n_states, n_actions), dtype=bool)
-    for i, row in rows:
-        for a, (j, r, t) in enumerate(row):
-            next_state[i, a], reward[i, a], terminated[i, a] = j, r, t
+        rows[index[tuple(s.tolist())]] = row
+    nxt = np.array([[j for j, _, _ in rows[i]] for i in range(len(index))])
+    reward = np.array([[r for _, r, _ in rows[i]] for i in range(len(index))])
+    ended = np.array([[t for _, _, t in rows[i]] for i in range(len(index))])
+    return np.array(list(index), dtype=np.int64), nxt, reward, ended
+
+
+def _reachable_values(env: PickupPlaceNEnv, start: np.ndarray) -> dict[tuple[int, ...], float]:
+    """Optimal values of every state reachable from ``start``, by a lazy BFS over ``env.step`` and value iteration."""
+    keys, next_state, reward, terminated = _reachable_tables(env, start)
     # a state where everything is delivered ends the episode: its value is 0
-    done = np.array([all(v == DELIVERED for v in key[2::3]) for key in index])
+    done = (keys[:, 2::3] == DELIVERED).all(axis=1)
     reward[done], terminated[done] = 0.0, True
-    values = ExactModel((n_states,), next_state, reward, terminated, [0]).optimal_values()
-    return {key: float(values[i]) for key, i in index.items()}
+    values = ExactModel((len(keys),), next_state, reward, terminated, [0]).optimal_values()
+    return {tuple(key): float(values[i]) for i, key in enumerate(keys.tolist())}
 
 
 def test_optimal_return_n2_matches_brute_force():
@@ -418,6 +422,38 @@ def test_optimal_return_n2_matches_brute_force():
         assert optimal_return(s[None])[0] == truth[tuple(s.tolist())]
         checked += len(keys)
     assert checked > 24 * 100  # every reachable state of each start was compared, not just the start
+
+
+@pytest.mark.parametrize("sparse", [True, False])
+def test_discounted_optimum_matches_value_iteration(sparse):
+    """Two objects, gamma 0.999: the dynamic program against value iteration over every state
+    reachable from random starts, for the sparse and the dense rewards."""
+    env = PickupPlaceNEnv(2, sparse=sparse)
+    gamma = 0.999
+    for start in sample_start_states(2, 4, np.random.default_rng(3)):
+        keys, nxt, reward, ended = _reachable_tables(env, start)
+        done = (keys[:, 2::3] == DELIVERED).all(axis=1)
+        values = np.zeros(len(keys))
+        while True:
+            new = (reward + gamma * np.where(ended, 0.0, values[nxt])).max(axis=1)
+            new[done] = 0.0
+            if np.max(np.abs(new - values)) < 1e-12:
+                break
+            values = new
+        np.testing.assert_allclose(optimal_discounted_return(keys, gamma, sparse), values, atol=1e-9)
+
+
+def test_vectorized_transition_matches_step():
+    rng = np.random.default_rng(0)
+    for sparse in (False, True):
+        env = PickupPlaceNEnv(2, sparse=sparse)
+        states = random_states(2, 400, rng)
+        actions = rng.integers(0, 8, size=len(states))
+        nxt, reward, terminated = transition(states, actions, sparse)
+        for s, a, n2, r, t in zip(states, actions, nxt, reward, terminated):
+            env.set_state(s)
+            obs, r_env, t_env, _, _ = env.step(int(a))
+            assert obs.tolist() == n2.tolist() and r_env == r and t_env == t
 
 
 @pytest.mark.parametrize("n, size", [(2, 300), (3, 400), (4, 40)])

@@ -97,7 +97,8 @@ def link_all(mdp, links):
 
 
 def solve(mdp, links, values, seeds):
-    return planning.propagate(task_model(mdp), links, values, np.asarray(seeds, dtype=np.int64), TOL, NO_LIMIT)
+    reach = np.zeros_like(values)  # not goal-directed: reach is not read
+    return planning.propagate(task_model(mdp), links, values, reach, np.asarray(seeds, dtype=np.int64), TOL, NO_LIMIT)
 
 
 def cold_solve(mdp, init: str = "vmax", seed: int = 0) -> np.ndarray:
@@ -264,7 +265,7 @@ def test_propagate_respects_max_backups():
     links = new_links(S, 2, 2)
     link_all(mdp, links)
     values = np.where(mdp["terminal"], 0.0, V_MAX)
-    n = planning.propagate(task_model(mdp), links, values, np.arange(S, dtype=np.int64), TOL, np.int64(3))
+    n = planning.propagate(task_model(mdp), links, values, np.zeros(S), np.arange(S, dtype=np.int64), TOL, np.int64(3))
     assert n == 3
 
 
@@ -285,7 +286,7 @@ def one_state(rewards, known=None):
 
 
 def greedy(m):
-    return planning.greedy_action(task_model(m), np.zeros(1), 0)
+    return planning.greedy_action(task_model(m), np.zeros(1), np.zeros(1), 0)
 
 
 @pytest.mark.parametrize(
@@ -310,7 +311,8 @@ def test_greedy_action_uses_values():
     nxt = np.array([[[1], [2], [2]], [[1], [1], [1]], [[2], [2], [2]]], dtype=np.int64)
     reward = np.array([[0.0, 0.0, 0.5], [0, 0, 0], [0, 0, 0]])
     model = planning.TaskModel(nxt, np.ones((3, 3, 1)), reward, np.ones((3, 3), dtype=bool), np.zeros(3, dtype=bool), GAMMA, V_MAX)
-    assert planning.greedy_action(model, np.array([0.0, 5.0, 5.0]), 0) == 2
-    assert planning.greedy_action(model, np.array([0.0, 6.0, 5.0]), 0) == 0
+    reach = np.zeros(3)
+    assert planning.greedy_action(model, np.array([0.0, 5.0, 5.0]), reach, 0) == 2
+    assert planning.greedy_action(model, np.array([0.0, 6.0, 5.0]), reach, 0) == 0
     reward[0, 2] = 0.0
-    assert planning.greedy_action(model, np.array([0.0, 5.0, 5.0]), 0) == 0
+    assert planning.greedy_action(model, np.array([0.0, 5.0, 5.0]), reach, 0) == 0

@@ -200,3 +200,133 @@ def test_simulated_end_states_converge_to_the_true_distribution(h, seed, stochas
     assert tv < 0.04
     expected = discounted @ reward[rows, policy]
     assert abs(result.returns.mean() - expected) < 5 * result.returns.std() / np.sqrt(n) + 1e-9
+
+
+# -- only the goal pays (goal-directed ties) ----------------------------------------------------
+
+
+def goal_only(mdp: FactoredMDP, seed: int) -> FactoredMDP:
+    """The MDP with every reward 0 but one: a random action, from a random value of its reward
+    features, pays 1 and ends the episode (a goal; every other step ends it as before)."""
+    h = mdp.hierarchy
+    rng = np.random.default_rng(seed)
+    a = int(rng.integers(h.n_actions))
+    reward = [{u: 0.0 for u in table} for table in mdp.reward]
+    u = list(reward[a])[int(rng.integers(len(reward[a])))]
+    reward[a][u] = 1.0
+    end = [dict(table) for table in mdp.end]
+    for (u0, v) in end[a]:
+        if u0 == u:
+            end[a][(u0, v)] = 1.0
+    return FactoredMDP(h, mdp.factors, reward, end)
+
+
+def true_task_chain(h, name, go_on, ends, reward, policy):
+    """Over full states, for a task run with ``policy``: its goal mask, and per state the
+    (exact) discounted reward, reach of the goal and, in a deterministic MDP, where it ends."""
+    states = all_states(h.nvec)
+    goal = condition_mask(h.node(name).goal, h.columns(states), len(states))
+    rows = np.arange(len(states))
+    P = go_on[rows, policy] * ~goal[None, :]  # moving on inside the task
+    M = np.eye(len(states)) - GAMMA * P
+    value = np.linalg.solve(M, reward[rows, policy])
+    reach = np.linalg.solve(M, GAMMA * go_on[rows, policy][:, goal].sum(axis=1))
+    return goal, value, reach
+
+
+def best_lexicographic(h, name, go_on, reward):
+    """Value iteration for a task over full states (its actions only, its goal terminal): the
+    best local value, then the best reach of its goal among the actions that attain it."""
+    states = all_states(h.nvec)
+    goal = condition_mask(h.node(name).goal, h.columns(states), len(states))
+    actions = list(h.effective_actions(name))
+    G, R = go_on[:, actions], reward[:, actions]
+    values = np.zeros(len(states))
+    while True:
+        new = np.where(goal, 0.0, (R + GAMMA * G @ values).max(axis=1))
+        if np.max(np.abs(new - values)) < 1e-13:
+            break
+        values = new
+    q = R + GAMMA * G @ values
+    eligible = q >= q.max(axis=1, keepdims=True) - 1e-9
+    reach = np.zeros(len(states))
+    while True:
+        q_reach = GAMMA * (G * ~goal[None, None, :]) @ reach + GAMMA * G[:, :, goal].sum(axis=2)
+        new = np.where(goal, 1.0, np.where(eligible, q_reach, -1.0).max(axis=1))
+        if np.max(np.abs(new - reach)) < 1e-13:
+            return goal, values, new
+        reach = new
+
+
+@PROPERTY
+@given(hierarchies(), seeds, st.booleans())
+def test_where_only_the_goal_pays_every_task_reaches_its_goal_optimally(h, seed, stochastic):
+    """Rewards 0 but at one goal transition: every leaf task's greedy policy (all pairs known)
+    has the best local value and, among the policies that have it, the best reach of its goal
+    (value iteration over full states), from every state."""
+    mdp = goal_only(FactoredMDP.random(h, seed, stochastic), seed)
+    go_on, ends, reward = mdp.tables()
+    core = CSRLCore(h, m=1, gamma=GAMMA, r_max=1.0, tol=1e-12)
+    fed(core.model, mdp)
+    states = all_states(h.nvec)
+    for name in leaf_tasks(h):
+        policy = core.nodes[name].greedy_actions(states)
+        goal, value, reach = true_task_chain(h, name, go_on, ends, reward, policy)
+        _, best_value, best_reach = best_lexicographic(h, name, go_on, reward)
+        np.testing.assert_allclose(value[~goal], best_value[~goal], atol=1e-7, err_msg=name)
+        np.testing.assert_allclose(reach[~goal], best_reach[~goal], atol=1e-7, err_msg=name)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(hierarchies(), seeds)
+def test_where_only_the_goal_pays_task_selection_is_optimal(h, seed):
+    """Deterministic dynamics, rewards 0 but at one goal transition, every pair known: the root's
+    choice of task (Algorithms 2 and 3) is optimal against value iteration on the true SMDP of
+    its tasks (each run with its greedy policy until its goal or the episode's end), from every
+    state where a task can start. (Instances where a task admitted somewhere can never reach its
+    goal from there are left out: the paper's rule makes such a pair fictitious for good.)"""
+    mdp = goal_only(FactoredMDP.random(h, seed, stochastic=False), seed)
+    go_on, ends, reward = mdp.tables()
+    core = CSRLCore(h, m=1, gamma=GAMMA, r_max=1.0, tol=1e-12)
+    fed(core.model, mdp)
+    states = all_states(h.nvec)
+    S = len(states)
+    tasks = [h.node(n) for n in h.root]
+    applicable = h.can_start(tasks, states)
+    # each task's option from every state: (discounted reward, discount, next state or -1 if the episode ended)
+    options = []
+    for task in tasks:
+        policy = core.nodes[task.name].greedy_actions(states)
+        goal = condition_mask(task.goal, h.columns(states), S)
+        out = []
+        for s in range(S):
+            ret, disc, at, ended = 0.0, 1.0, s, False
+            for _ in range(4 * S):
+                a = policy[at]
+                ret += disc * reward[at, a]
+                disc *= GAMMA
+                nxt = np.flatnonzero(go_on[at, a] > 0)
+                if not len(nxt):
+                    ended = True
+                    break
+                at = int(nxt[0])
+                if goal[at]:
+                    break
+            else:
+                assume(not applicable[s, tasks.index(task)])  # loops forever where it may start
+            out.append((ret, disc, -1 if ended else at))
+        options.append(out)
+    values = np.zeros(S)
+    for _ in range(10_000):
+        q = np.full((S, len(tasks)), -np.inf)
+        for i in range(len(tasks)):
+            for s in np.flatnonzero(applicable[:, i]):
+                ret, disc, at = options[i][s]
+                q[s, i] = ret + (disc * values[at] if at >= 0 else 0.0)
+        new = np.where(applicable.any(axis=1), q.max(axis=1), 0.0)
+        if np.max(np.abs(new - values)) < 1e-13:
+            break
+        values = new
+    for s in np.flatnonzero(applicable.any(axis=1)):
+        chosen = core.leaf_for(states[s].tolist())
+        assert q[s, [t.name for t in tasks].index(chosen)] >= values[s] - 1e-7, (s, chosen)

@@ -37,8 +37,8 @@ class Query(BaseCallback):
         self.answers: list[np.ndarray] = []
 
     def _on_step(self) -> bool:
-        if self.n_calls % self.every == 0:
-            self.answers.append(self.model.predict(self.states, deterministic=True)[0])
+        if self.n_calls % self.every == 0:  # the deployment policy, and the exploring one
+            self.answers.append(self.model.predict(self.states, deterministic=(self.n_calls // self.every) % 2 == 0)[0])
         return True
 
 
@@ -103,8 +103,9 @@ def test_queries_leave_the_learner_as_it_was():
     simulations = {name: (sel.simulations, len(sel._outcomes), len(sel._values)) for name, sel in core.selections.items()}
     pending = {name: node.dirty for name, node in core.nodes.items()}
     figures = core.stats()  # what TensorBoard shows as training work (csrl/...)
-    actions = model.predict(sample_states("CSRL/PickupPlace2-v0", 50), deterministic=True)[0]
-    assert actions.shape == (50,)
+    for deterministic in (True, False):
+        actions = model.predict(sample_states("CSRL/PickupPlace2-v0", 50), deterministic=deterministic)[0]
+        assert actions.shape == (50,)
     for key, value in learned_state(model).items():
         np.testing.assert_array_equal(value, before[key], err_msg=key)
     assert (core._watch_leaf, core._watch_step, core._watch_changes, list(core.stack)) == watch

@@ -1,9 +1,11 @@
 """What the benchmark measures on a trained model, against each environment's exact optimum.
 
 - :func:`is_optimal`: the greedy policy earns the optimal return from every start state of an
-  :class:`~csrl_envs.exact.ExactModel` (pickup and place);
+  :class:`~csrl_envs.exact.ExactModel` (pickup and place), for the exploring policy
+  (``predict(deterministic=False)``, R-MAX's) or the deployment one (``deterministic=True``);
 - :func:`greedy_gaps`: optimal minus achieved return from given starts of a multi-object pickup
-  and place, the learner acting greedily with its task stack;
+  and place, the learner acting greedily with its task stack; :func:`policy_gaps` the same for
+  ``predict``'s policy, rolled out on the exact dynamics without touching the learner;
 - :func:`normalized`: ``(R - R_random) / (R* - R_random)``, the score that puts every env on one
   scale (0: a uniformly random policy, 1: the optimum);
 - :func:`random_mean_return`: ``R_random`` of an env, by running a uniformly random policy.
@@ -20,19 +22,21 @@ from stable_baselines3.common.callbacks import BaseCallback
 from csrl_envs.exact import ExactModel
 
 
-def greedy_table(model, exact: ExactModel) -> np.ndarray:
-    """The model's greedy action in every state of the exact model (one batched ``predict``)."""
-    return model.predict(exact.features(np.arange(exact.n_states)), deterministic=True)[0]
+def greedy_table(model, exact: ExactModel, deterministic: bool = False) -> np.ndarray:
+    """The model's action in every state of the exact model (one batched ``predict``): the
+    exploring policy, or with ``deterministic`` the deployment one."""
+    return model.predict(exact.features(np.arange(exact.n_states)), deterministic=deterministic)[0]
 
 
-def is_optimal(model, exact: ExactModel, optimal: np.ndarray, horizon: int = 1000, atol: float = 1e-9) -> bool:
-    """True if following the greedy policy earns the optimal return from every start state.
+def is_optimal(model, exact: ExactModel, optimal: np.ndarray, horizon: int = 1000, atol: float = 1e-9, deterministic: bool = False) -> bool:
+    """True if following the greedy policy (the exploring one, or with ``deterministic`` the
+    deployment one) earns the optimal return from every start state.
 
     All starts are rolled out at once on the exact model; the check stops at the first
     start whose return so far plus the optimal value of where it stands falls short of
     its optimal value (it can no longer be optimal).
     """
-    table = greedy_table(model, exact)
+    table = greedy_table(model, exact, deterministic)
     target = optimal[exact.initial_states]
     states = exact.initial_states.copy()
     returns = np.zeros(len(states))
@@ -52,22 +56,93 @@ def is_optimal(model, exact: ExactModel, optimal: np.ndarray, horizon: int = 100
 
 
 class OptimalityCallback(BaseCallback):
-    """Record the first step at which the greedy policy is optimal from every start state
-    (checked every ``check_every`` steps; the checks' own time is kept in ``check_time``)."""
+    """Record the first step at which the exploring greedy policy (``steps_to_optimal``) and the
+    deployment policy (``steps_to_optimal_deployed``) are optimal from every start state
+    (checked every ``check_every`` steps, every ``10 * check_every`` after ``200 * check_every``;
+    the checks' own time is kept in ``check_time``), and both policies' exact returns at the
+    steps ``compare_at``."""
 
-    def __init__(self, exact: ExactModel, check_every: int = 100) -> None:
+    def __init__(self, exact: ExactModel, check_every: int = 100, compare_at: tuple[int, ...] = (5_000,)) -> None:
         super().__init__()
         self.exact = exact
         self.optimal = exact.optimal_values()
         self.check_every = check_every
+        self.compare_at = compare_at
         self.steps_to_optimal: int | None = None
+        self.steps_to_optimal_deployed: int | None = None
+        self.compared: dict[int, dict[str, float]] = {}  # step -> the two policies' exact returns (see compare)
+        self.check_time = 0.0
+
+    def compare(self) -> dict[str, float]:
+        """The exploring and the deployment policy now: exact mean return over every start, and
+        the starts from which the deployment policy earns at least as much."""
+        explore = self.exact.evaluate(greedy_table(self.model, self.exact))
+        deploy = self.exact.evaluate(greedy_table(self.model, self.exact, deterministic=True))
+        return {
+            "exploring": float(explore.mean()), "deployed": float(deploy.mean()),
+            "deployed_at_least": float(np.mean(deploy >= explore - 1e-9)), "starts": float(len(deploy)),
+        }
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps in self.compare_at:
+            start = time.perf_counter()
+            self.compared[self.num_timesteps] = self.compare()
+            self.check_time += time.perf_counter() - start
+        every = self.check_every if self.num_timesteps <= 200 * self.check_every else 10 * self.check_every  # coarser late
+        if self.num_timesteps % every == 0 and None in (self.steps_to_optimal, self.steps_to_optimal_deployed):
+            start = time.perf_counter()
+            if self.steps_to_optimal is None and is_optimal(self.model, self.exact, self.optimal):
+                self.steps_to_optimal = self.num_timesteps
+            if self.steps_to_optimal_deployed is None and is_optimal(self.model, self.exact, self.optimal, deterministic=True):
+                self.steps_to_optimal_deployed = self.num_timesteps
+            self.check_time += time.perf_counter() - start
+        return True
+
+
+def policy_gaps(model, starts: np.ndarray, deterministic: bool = True, horizon: int = 1000, gamma: float | None = None, sparse: bool = False) -> np.ndarray:
+    """Optimal minus achieved return of ``predict``'s policy from each start state of a
+    multi-object pickup and place, all starts rolled out at once on the exact dynamics
+    (:func:`csrl_envs.pickup_place_n.transition`); a pure query: the learner is not touched.
+
+    ``gamma=None``: the undiscounted return of the dense rewards (the shortest tours);
+    otherwise the ``gamma``-discounted return of the env's rewards (``sparse``: only the
+    deliveries pay), against :func:`~csrl_envs.pickup_place_n.optimal_discounted_return`.
+    """
+    from csrl_envs.pickup_place_n import optimal_discounted_return, optimal_return, transition
+
+    states = np.asarray(starts, dtype=np.int64).copy()
+    alive = np.arange(len(states))
+    returns = np.zeros(len(states))
+    discount = 1.0
+    for _ in range(horizon):
+        if alive.size == 0:
+            break
+        actions = model.predict(states, deterministic=deterministic)[0]
+        states, reward, terminated = transition(states, actions, sparse=sparse and gamma is not None)
+        returns[alive] += discount * reward
+        discount *= 1.0 if gamma is None else gamma
+        states, alive = states[~terminated], alive[~terminated]
+    optimal = optimal_return(starts) if gamma is None else optimal_discounted_return(starts, gamma, sparse)
+    return optimal - returns
+
+
+class GapCallback(BaseCallback):
+    """Record the first step at which the deployment policy is optimal from every one of
+    ``starts`` (multi-object pickup and place; :func:`policy_gaps` with ``gamma`` and ``sparse``
+    every ``check_every`` steps, its time kept in ``check_time``)."""
+
+    def __init__(self, starts: np.ndarray, check_every: int = 2000, gamma: float | None = None, sparse: bool = False) -> None:
+        super().__init__()
+        self.starts, self.gamma, self.sparse = starts, gamma, sparse
+        self.check_every = check_every
+        self.steps_to_optimal_deployed: int | None = None
         self.check_time = 0.0
 
     def _on_step(self) -> bool:
-        if self.steps_to_optimal is None and self.num_timesteps % self.check_every == 0:
+        if self.steps_to_optimal_deployed is None and self.num_timesteps % self.check_every == 0:
             start = time.perf_counter()
-            if is_optimal(self.model, self.exact, self.optimal):
-                self.steps_to_optimal = self.num_timesteps
+            if np.all(policy_gaps(self.model, self.starts, gamma=self.gamma, sparse=self.sparse) <= 1e-9):
+                self.steps_to_optimal_deployed = self.num_timesteps
             self.check_time += time.perf_counter() - start
         return True
 

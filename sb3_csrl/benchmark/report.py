@@ -66,7 +66,7 @@ def run_row(result: dict[str, Any], env: EnvInfo) -> dict[str, Any]:
     moving = np.convolve(returns, np.ones(window) / window, mode="valid") if n else np.zeros(0)
     reach = _first_reaching(normalized(moving, env.optimal, env.random), 0.95)
     row: dict[str, Any] = {
-        "suite": spec["suite"], "algorithm": spec["algorithm"], "env": spec["env"], "seed": spec["seed"],
+        "suite": spec["suite"], "algorithm": spec["algorithm"], "env": spec["env"], "seed": spec["seed"], "check": spec.get("check"),
         "episodes": n, "steps": result["steps"], "wall_time": result["wall"],
         "accumulated": float(returns.sum()), "regret": float(env.optimal * n - returns.sum()),
         "final_score": float(normalized(returns[-WINDOW:].mean(), env.optimal, env.random)) if n else float("nan"),
@@ -79,9 +79,14 @@ def run_row(result: dict[str, Any], env: EnvInfo) -> dict[str, Any]:
         row["steps_to_optimal"] = at
         row["episode_optimal"] = None if at is None else int(np.searchsorted(steps, at) + 1)
         row["final_optimal"] = result["final_optimal"]
-    for key in ("greedy_gap", "optimal_starts", "greedy_start_value", "optimal_start_value", "converged_at", "simulations"):
+    if "steps_to_optimal_deployed" in result:
+        row["steps_to_optimal_deployed"] = result["steps_to_optimal_deployed"]
+    for key in ("greedy_gap", "optimal_starts", "greedy_start_value", "optimal_start_value", "converged_at", "simulations", "final_optimal_deployed"):
         if key in result:
             row[key] = result[key]
+    for step, figures in result.get("compared", {}).items():  # both policies' exact returns at a step
+        for name, value in figures.items():
+            row[f"{name}@{step}"] = value
     return row
 
 
@@ -121,11 +126,15 @@ def summary_markdown(runs, envs: dict[str, EnvInfo]) -> str:
     for env_label, env_runs in runs.groupby("env", sort=False):
         env = envs[env_label]
         lines.append(f"### {env_label}: optimal mean return {env.optimal:.4g}, uniformly random {env.random:.4g}\n")
-        checked = "steps_to_optimal" in env_runs
+        checks = set(env_runs["check"]) if "check" in env_runs else set()
+        checked = "exact" in checks
         header = ["algorithm", "seeds", "accumulated reward, IQM [95% CI]", "regret, IQM", "final score, IQM [95% CI]",
                   "env steps to 0.95", "episodes to 0.95"]
         if checked:
             header += ["steps to optimal", "episode optimal"]
+        deployed = bool(checks & {"exact", "gaps_optimal"})
+        if deployed:
+            header += ["steps to optimal, deployment policy"]
         header += ["wall s, median"]
         lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         for algo, rows in env_runs.groupby("algorithm", sort=False):
@@ -137,6 +146,8 @@ def summary_markdown(runs, envs: dict[str, EnvInfo]) -> str:
                      _median_range(rows["steps_to_0.95"].tolist()), _median_range(rows["episodes_to_0.95"].tolist())]
             if checked:
                 cells += [_median_range(rows["steps_to_optimal"].tolist()), _median_range(rows["episode_optimal"].tolist())]
+            if deployed:
+                cells.append(_median_range(rows["steps_to_optimal_deployed"].tolist()))
             cells.append(f"{rows['wall_time'].median():.1f}")
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")

@@ -40,9 +40,12 @@ class RunSpec:
     :param n_envs: parallel envs (PPO)
     :param episodes: stop after this many episodes, or
     :param steps: after this many environment steps
-    :param check: what to measure on the model: ``"exact"`` (steps until the greedy policy is
-        optimal from every start, on pickup and place's exact model), ``"gaps"`` (the greedy
-        gap on 200 fixed two-object starts at the end), ``"toy_text"`` (the greedy start value
+    :param check: what to measure on the model: ``"exact"`` (steps until the exploring greedy
+        policy and the deployment policy are optimal from every start, on pickup and place's
+        exact dense model, and both policies' exact returns after 5,000 steps), ``"gaps"`` (the
+        greedy gap on 200 fixed two-object starts at the end), ``"gaps_optimal"`` (also the steps until
+        the deployment policy is optimal from all of them: the discounted optimum of what the
+        env pays, with the learner's gamma), ``"toy_text"`` (the greedy start value
         on a toy-text env's true model), ``"converge"`` (stop once the last 50 episodes are
         within 5% of ``optimal``), ``"memory"`` (resident memory every 5,000 steps) or ``None``
     :param optimal: the env's optimal mean return (for ``"converge"``)
@@ -186,13 +189,20 @@ def execute(spec: RunSpec, out: str | None = None) -> dict[str, Any]:
     model = make_model(spec, tensorboard_log)
     recorder = EpisodeRecorder(spec.episodes)
     callbacks: list[BaseCallback] = [recorder]
-    optimality = convergence = memory = None
+    optimality = convergence = memory = gaps = None
     if spec.check == "exact":
         from csrl_envs.pickup_place import pickup_place_exact_model
         from sb3_csrl.benchmark.metrics import OptimalityCallback
 
-        optimality = OptimalityCallback(pickup_place_exact_model())
+        optimality = OptimalityCallback(pickup_place_exact_model())  # the dense model, whatever the env pays
         callbacks.append(optimality)
+    elif spec.check == "gaps_optimal":
+        from csrl_envs.pickup_place_n import sample_start_states
+        from sb3_csrl.benchmark.metrics import GapCallback
+
+        # optimal: the discounted optimum of what the env pays (with the learner's gamma)
+        gaps = GapCallback(sample_start_states(2, 200, np.random.default_rng(12345)), gamma=model.gamma, sparse=bool(spec.env_kwargs.get("sparse", False)))
+        callbacks.append(gaps)
     elif spec.check == "converge":
         convergence = ConvergenceStop(recorder, spec.optimal - 0.05 * abs(spec.optimal))
         callbacks.append(convergence)
@@ -201,8 +211,9 @@ def execute(spec: RunSpec, out: str | None = None) -> dict[str, Any]:
         callbacks.append(memory)
     steps = spec.steps if spec.steps is not None else 10**12
     model.learn(steps, callback=CallbackList(callbacks), tb_log_name=f"{spec.algorithm}_seed{spec.seed}")
-    if optimality is not None:
-        recorder.pause += optimality.check_time
+    for check in (optimality, gaps):
+        if check is not None:
+            recorder.pause += check.check_time
     record: dict[str, Any] = {
         "spec": asdict(spec),
         "episodes": {"return": recorder.returns, "length": recorder.lengths, "steps": recorder.steps, "wall": recorder.walls},
@@ -214,14 +225,19 @@ def execute(spec: RunSpec, out: str | None = None) -> dict[str, Any]:
         from sb3_csrl.benchmark.metrics import is_optimal
 
         record["steps_to_optimal"] = optimality.steps_to_optimal
+        record["steps_to_optimal_deployed"] = optimality.steps_to_optimal_deployed
+        record["compared"] = {str(k): v for k, v in optimality.compared.items()}
         record["final_optimal"] = bool(is_optimal(model, optimality.exact, optimality.optimal))
-    if spec.check == "gaps":
+        record["final_optimal_deployed"] = bool(is_optimal(model, optimality.exact, optimality.optimal, deterministic=True))
+    if spec.check in ("gaps", "gaps_optimal"):
         from csrl_envs.pickup_place_n import sample_start_states
         from sb3_csrl.benchmark.metrics import greedy_gaps
 
-        gaps = greedy_gaps(model, sample_start_states(2, 200, np.random.default_rng(12345)))
-        record["greedy_gap"] = float(np.mean(gaps))
-        record["optimal_starts"] = float(np.mean(gaps <= 1e-9))
+        if gaps is not None:
+            record["steps_to_optimal_deployed"] = gaps.steps_to_optimal_deployed
+        final = greedy_gaps(model, sample_start_states(2, 200, np.random.default_rng(12345)))
+        record["greedy_gap"] = float(np.mean(final))
+        record["optimal_starts"] = float(np.mean(final <= 1e-9))
     if spec.check == "toy_text":
         from csrl_envs.exact import TabularMDP
 

@@ -1,11 +1,15 @@
 """The benchmark's suites: which runs each makes, what they are measured against, its tables and figures.
 
 =========  ==============================================================================
-``fig6``   pickup and place (the paper's Fig. 6): CSRL, Factored R-MAX, Factored epsilon-greedy,
+``fig6``   pickup and place (the paper's Fig. 6): CSRL, Factored R-MAX and Factored epsilon-greedy
+           (given the DBN inside each task, as the paper ran them; ``*_flat`` over all features),
            R-MAXQ (m=5, with state abstraction; ``rmaxq_full`` without); 1000 episodes; steps
-           until the greedy policy is optimal from every start
+           until the greedy policy (exploring, and the deployment one) is optimal from every start
 ``fig7``   two objects (Fig. 7): CSRL (task selection by simulation), random task selection,
            SMDP-RMAX, Factored R-MAX Random, Factored epsilon-greedy Random; gamma 0.999; 500 episodes
+``sparse`` only the goals pay (no step cost): pickup and place, two objects and the household
+           with ``sparse=True`` beside the dense envs, CSRL with goal-directed ties and as the paper
+           plans (``csrl_paper``); steps to optimal on the dense exact model
 ``fig8``   the household (Fig. 8): Multi-CSRL and Multi-FRMAX (fixed room order); 200 episodes
 ``scale``  1 to 8 objects: episodes and time until the last 50 episodes are within 5% of the
            optimum, peak memory (a process per run)
@@ -57,7 +61,7 @@ class Suite:
     envs: list[Env]
     default: list[str]  # the algorithms run unless --algorithms says otherwise
     seeds: int
-    episodes: int | None = None
+    episodes: int | dict[str, int] | None = None  # per env label, or for every env
     steps: dict[str, int] | None = None  # env label -> step budget
     fresh: bool = False  # a process per run (its peak memory is its own)
     info: Callable[[Env], EnvInfo] | None = None
@@ -80,7 +84,8 @@ class Suite:
                     out.append(RunSpec(
                         suite=self.name, algorithm=algo_name, env=env.label, seed=seed, cls=algo.cls, settings=settings,
                         objects=dict(algo.objects), env_id=env.env_id, env_kwargs=dict(env.env_kwargs), wrapper=env.wrapper,
-                        n_envs=n_envs, episodes=episodes if episodes is not None else self.episodes,
+                        n_envs=n_envs, episodes=episodes if episodes is not None else (
+                            self.episodes.get(env.label) if isinstance(self.episodes, dict) else self.episodes),
                         steps=steps if steps is not None else (self.steps or {}).get(env.label),
                         check=env.check, optimal=info.optimal,
                     ))
@@ -127,14 +132,17 @@ def _pickup_place_info(env: Env) -> EnvInfo:
     import sb3_csrl  # noqa: F401  (registers the environments)
     from csrl_envs.pickup_place import pickup_place_exact_model
 
-    return EnvInfo(env.label, pickup_place_exact_model().optimal_mean_return(), _random(env))
+    return EnvInfo(env.label, pickup_place_exact_model(env.env_kwargs.get("sparse", False)).optimal_mean_return(), _random(env))
 
 
 def _objects_info(env: Env) -> EnvInfo:
     import sb3_csrl  # noqa: F401
+    from csrl_envs.pickup_place import REWARD_DELIVER
     from csrl_envs.pickup_place_n import optimal_mean_return
 
     n = env.env_kwargs.get("n_objects", 2)
+    if env.env_kwargs.get("sparse", False):
+        return EnvInfo(env.label, REWARD_DELIVER * n, _random(env))  # every delivery within the cap is optimal
     optimal, _ = optimal_mean_return(n, n_samples=None if n <= 2 else 10_000)
     return EnvInfo(env.label, optimal, _random(env))
 
@@ -143,7 +151,7 @@ def _household_info(env: Env) -> EnvInfo:
     import sb3_csrl  # noqa: F401
     from csrl_envs.household import HouseholdEnv
 
-    return EnvInfo(env.label, HouseholdEnv().optimal_mean_return(), _random(env))
+    return EnvInfo(env.label, HouseholdEnv(sparse=env.env_kwargs.get("sparse", False)).optimal_mean_return(), _random(env))
 
 
 def _toy_text_info(env: Env) -> EnvInfo:
@@ -178,13 +186,19 @@ def _by_env(env: Env) -> EnvInfo:
 def _fig6_table(runs, results, envs) -> str:
     info = envs["PickupPlace"]
     episodes = int(runs["episodes"].max())
-    lines = [f"{'algorithm':<24} {'steps to optimal: median (min-max)':>36} {'optimal runs':>13} {'accumulated reward':>19} {'wall s (median)':>16}"]
+    def median_range(values) -> tuple[str, int]:
+        reached = [int(v) for v in values if v is not None and not np.isnan(v)]
+        return (f"{int(np.median(reached))} ({min(reached)}-{max(reached)})" if reached else "never"), len(reached)
+
+    lines = [f"{'algorithm':<30} {'steps to optimal: median (min-max)':>36} {'optimal runs':>13} {'deployment policy':>22} "
+             f"{'accumulated reward':>19} {'wall s (median)':>16}"]
     for algo, rows in runs.groupby("algorithm", sort=False):
-        reached = [int(v) for v in rows["steps_to_optimal"] if v is not None and not np.isnan(v)]
-        steps = f"{int(np.median(reached))} ({min(reached)}-{max(reached)})" if reached else "never"
-        lines.append(f"{algo:<24} {steps:>36} {len(reached):>6}/{len(rows):<6} {rows['accumulated'].mean():>19.0f} {rows['wall_time'].median():>16.2f}")
+        steps, n = median_range(rows["steps_to_optimal"])
+        deployed, _ = median_range(rows["steps_to_optimal_deployed"]) if "steps_to_optimal_deployed" in rows else ("-", 0)
+        lines.append(f"{algo:<30} {steps:>36} {n:>6}/{len(rows):<6} {deployed:>22} {rows['accumulated'].mean():>19.0f} {rows['wall_time'].median():>16.2f}")
     lines.append(f"\nexact optimum: accumulated {episodes * info.optimal:.0f} ({episodes} x optimal mean return {info.optimal:.4f}); "
-                 "steps to optimal at a resolution of 100 steps, the check's time not counted")
+                 "steps to optimal (the exploring greedy policy, predict(deterministic=False); the deployment policy, "
+                 "deterministic=True) at a resolution of 100 steps (1,000 after 20,000), the check's time not counted")
     return "\n".join(lines)
 
 
@@ -230,6 +244,47 @@ def _scale_table(runs, results, envs) -> str:
         lines.append(f"{n:>7} {envs[r['spec']['env']].optimal:>12.2f} {'yes' if done else 'no':>10} {len(r['episodes']['return']):>9} "
                      f"{r['steps']:>9} {r['wall']:>8.0f} {r['peak_memory_mb']:>8.0f} {r.get('simulations', 0):>12.0f}")
     lines.append("converged: the mean return of the last 50 episodes within 5% of the optimal mean return")
+    return "\n".join(lines)
+
+
+def _sparse_table(runs, results, envs) -> str:
+    """Per env and algorithm: steps until optimal on the dense exact model (pickup and place: from
+    every start, the exploring and the deployment policy; two objects: the deployment policy from
+    200 fixed starts), the ratio to the dense env, and the household's last-50 mean."""
+    checks = {r["spec"]["env"]: r["spec"]["check"] for r in results}
+    columns = {"exact": (("steps_to_optimal", "exploring"), ("steps_to_optimal_deployed", "deployed")), "gaps_optimal": (("steps_to_optimal_deployed", "deployed"),)}
+    lines = []
+    medians: dict[tuple[str, str], float | None] = {}
+    for env_label, env_runs in runs.groupby("env", sort=False):
+        info = envs[env_label]
+        lines.append(f"{env_label} (optimal mean return {info.optimal:.4g}):")
+        for algo, rows in env_runs.groupby("algorithm", sort=False):
+            cells = [f"  {algo:<12}"]
+            for column, label in columns.get(checks[env_label], ()):
+                reached = [int(v) for v in rows[column] if v is not None and not np.isnan(v)]
+                medians[(env_label, f"{algo}:{label}")] = float(np.median(reached)) if len(reached) == len(rows) else None
+                text = f"{int(np.median(reached))} ({min(reached)}-{max(reached)})" if reached else "never"
+                cells.append(f"{label} optimal at {text} steps, {len(reached)}/{len(rows)} runs")
+            if checks[env_label] == "gaps_optimal":
+                cells.append(f"final greedy gap {rows['greedy_gap'].mean():.3f}, optimal from {rows['optimal_starts'].mean():.1%} of the starts")
+            if checks[env_label] == "exact" and "exploring@5000" in rows:
+                cells.append(f"at 5,000 steps deployed {rows['deployed@5000'].mean():.3f} vs exploring {rows['exploring@5000'].mean():.3f} "
+                             f"(at least as much from {rows['deployed_at_least@5000'].mean():.1%} of the starts)")
+            if checks[env_label] is None:
+                last = np.mean([np.mean(r["episodes"]["return"][-50:]) for r in results
+                                if r["spec"]["algorithm"] == algo and r["spec"]["env"] == env_label])
+                cells.append(f"last-50 mean {last:.1f} ({last / info.optimal:.1%} of the optimum), mean accumulated {rows['accumulated'].mean():.0f}")
+            lines.append("; ".join(cells))
+        lines.append("")
+    for sparse, dense in (("PickupPlaceSparse", "PickupPlace"), ("PickupPlace2Sparse", "PickupPlace2")):
+        for key in ("csrl:exploring", "csrl:deployed"):
+            a, b = medians.get((sparse, key)), medians.get((dense, key))
+            if a and b:
+                lines.append(f"{sparse} / {dense}, median steps to optimal ({key.split(':')[1]} policy): {a / b:.2f}x")
+    lines.append("optimal: pickup and place, on the dense exact model (the shortest deliveries) whatever the env paid, from "
+                 "all 5,600 starts; two objects, from 200 fixed starts, the discounted optimum of what the env pays (sparse: "
+                 "an early first delivery can beat a shorter tour; the final greedy gap is on the dense rewards). Steps at a resolution of 100 "
+                 "(1,000 after 20,000) and 2,000; the checks' time not counted")
     return "\n".join(lines)
 
 
@@ -286,10 +341,13 @@ SUITES: dict[str, Suite] = {
     "fig6": Suite(
         "fig6",
         algorithms={
-            "csrl": Algo("CSRL"), "factored_rmax": Algo("FactoredRMAX"), "factored_epsilon_greedy": Algo("FactoredEpsilonGreedy"),
+            "csrl": Algo("CSRL"),
+            # "given the task DBN structures for both Get and Put" (the paper): the DBN inside the hierarchy's tasks
+            "factored_rmax": Algo("FactoredRMAX", TASKS), "factored_epsilon_greedy": Algo("FactoredEpsilonGreedy", TASKS),
             "rmaxq": Algo("RMAXQ", {"m": 5}),  # with Dietterich's state abstraction, as the paper ran it
             "rmaxq_full": Algo("RMAXQ", {"m": 5, "state_abstraction": False}),  # every model over full states
-            "factored_rmax_tasks": Algo("FactoredRMAX", TASKS),  # the DBN inside the hierarchy's tasks
+            # flat: one model over all features, no tasks
+            "factored_rmax_flat": Algo("FactoredRMAX"), "factored_epsilon_greedy_flat": Algo("FactoredEpsilonGreedy"),
             # Diuk, Cohen & Littman's (2008) looser DBN, for comparisons with their numbers
             "factored_rmax_diuk": Algo("FactoredRMAX", {}, {"dbn": "csrl_envs.pickup_place:diuk_dbn()"}),
             "smdp_rmax": Algo("CSRL", {"task_selection": "smdp_rmax"}),
@@ -324,6 +382,24 @@ SUITES: dict[str, Suite] = {
         envs=[Env("Household", "CSRL/Household-v0")],
         default=["multi_csrl", "multi_frmax", "multi_csrl_parent_learning"],
         seeds=10, episodes=200, info=_by_env, table=_fig8_table,
+    ),
+    "sparse": Suite(
+        "sparse",
+        algorithms={
+            "csrl": Algo("CSRL"),
+            "csrl_paper": Algo("CSRL", {"goal_directed": False}),  # tasks planned on their local reward alone
+        },
+        envs=[
+            Env("PickupPlace", "CSRL/PickupPlace-v0", check="exact"),
+            Env("PickupPlaceSparse", "CSRL/PickupPlace-v0", {"sparse": True}, check="exact"),
+            Env("PickupPlace2", "CSRL/PickupPlace2-v0", check="gaps_optimal"),
+            Env("PickupPlace2Sparse", "CSRL/PickupPlace2-v0", {"sparse": True}, check="gaps_optimal"),
+            Env("HouseholdSparse", "CSRL/Household-v0", {"sparse": True}),
+        ],
+        default=["csrl", "csrl_paper"], seeds=10,
+        episodes={"PickupPlace": 300, "PickupPlaceSparse": 300, "PickupPlace2": 300, "PickupPlace2Sparse": 300, "HouseholdSparse": 200},
+        steps={"PickupPlace": 40_000, "PickupPlaceSparse": 40_000, "PickupPlace2": 60_000, "PickupPlace2Sparse": 60_000, "HouseholdSparse": 200_000},
+        info=_by_env, table=_sparse_table,
     ),
     "scale": Suite(
         "scale",

@@ -1,0 +1,123 @@
+"""The deployment policy: ``predict(deterministic=True)`` is greedy in the model as learned,
+with no R-MAX optimism, for every algorithm; learning still acts with R-MAX's policy.
+
+References: the exact model of pickup and place (every start), and the same experience fed to
+learners that differ only in ``r_max``.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import sb3_csrl  # noqa: F401  (registers the environments)
+from csrl_envs.pickup_place import pickup_place_exact_model, pickup_place_hierarchy
+from sb3_csrl import CSRL, RMAXQ, FactoredEpsilonGreedy, FactoredRMAX
+from sb3_csrl.execution import CSRLCore
+from sb3_csrl.maxq import MaxQHierarchy
+from sb3_csrl.rmaxq import RMAXQCore
+
+EXACT = pickup_place_exact_model()
+STATES = EXACT.features(np.arange(EXACT.n_states))
+
+
+def experience(n: int, seed: int):
+    """``n`` transitions of pickup and place from random states and actions (the exact model)."""
+    rng = np.random.default_rng(seed)
+    for s, a in zip(rng.integers(EXACT.n_states, size=n).tolist(), rng.integers(EXACT.n_actions, size=n).tolist()):
+        done = bool(EXACT.terminated[s, a])
+        yield STATES[s].tolist(), a, float(EXACT.reward[s, a]), STATES[EXACT.next_state[s, a]].tolist(), done
+
+
+@pytest.mark.parametrize("m", [1, 3])
+@pytest.mark.parametrize("planning", ["hierarchical", "global"])
+def test_the_deployment_policy_never_depends_on_r_max(m, planning):
+    """Two learners fed the same experience, one believing the largest reward is 20 and the other
+    2000: their exploring policies differ (optimism), their deployment policies do not."""
+    cores = [CSRLCore(pickup_place_hierarchy(), m=m, gamma=0.99, r_max=r_max, planning=planning) for r_max in (20.0, 2000.0)]
+    for transition in experience(20_000, seed=m):
+        for core in cores:
+            core.observe(*transition, transition[-1])
+    deployed = [core.deployed_actions(STATES) for core in cores]
+    np.testing.assert_array_equal(deployed[0], deployed[1])
+    for name in cores[0].nodes:  # the optimism they explore with does differ
+        cores[0].nodes[name].plan(), cores[1].nodes[name].plan()
+        assert not np.allclose(cores[0].nodes[name].values, cores[1].nodes[name].values)
+
+
+def test_rmaxq_deployment_never_depends_on_r_max():
+    from csrl_envs.pickup_place import maxq_hierarchy
+
+    spec = maxq_hierarchy().to_dict()
+    cores = [RMAXQCore(MaxQHierarchy.from_dict({**spec, "r_max": r}), 2, 0.99, r) for r in (20.0, 2000.0)]
+    for s, a, r, s2, done in experience(20_000, seed=5):
+        for core in cores:
+            core.observe(s, a, r, s2, done, done)
+    np.testing.assert_array_equal(cores[0].deployed_actions(STATES), cores[1].deployed_actions(STATES))
+
+
+def test_pairs_seen_fewer_than_m_times_use_what_was_seen():
+    """With m=50 the learner knows almost nothing after 100,000 random transitions, but the
+    deployment policy plans with the samples it has: it is optimal from nearly every start."""
+    core = CSRLCore(pickup_place_hierarchy(), m=50, gamma=0.99, r_max=20.0)
+    for transition in experience(100_000, seed=1):
+        core.observe(*transition, transition[-1])
+    assert core.model.known_fraction() < 0.05  # the learner knows almost nothing
+    returns = EXACT.evaluate(core.deployed_actions(STATES))
+    optimal = EXACT.optimal_values()[EXACT.initial_states]
+    assert np.mean(np.isclose(returns, optimal)) > 0.9
+
+
+@pytest.mark.parametrize(
+    "cls", [CSRL, pytest.param(FactoredRMAX, marks=pytest.mark.slow), pytest.param(FactoredEpsilonGreedy, marks=pytest.mark.slow), RMAXQ],
+    ids=lambda c: c.__name__,
+)
+def test_the_deployment_policy_earns_at_least_the_exploring_one(cls):
+    """After 5,000 steps (the greedy policy still explores), over all 5,600 starts of the exact
+    model: the deployment policy's mean return is at least the exploring one's, and so is its
+    return from (nearly) every start. (R-MAXQ's falls short from 1-2% of them: where every route
+    of a subtask passes a pair never seen, waiting is worth more than the pessimistic pair.)"""
+    model = cls("CSRL/PickupPlace-v0", seed=0).learn(5_000)
+    deployed = EXACT.evaluate(model.predict(STATES, deterministic=True)[0])
+    exploring = EXACT.evaluate(model.predict(STATES, deterministic=False)[0])
+    assert deployed.mean() >= exploring.mean()
+    assert np.mean(deployed >= exploring) >= (0.98 if cls is RMAXQ else 1.0)
+
+
+def test_learning_still_acts_with_r_max():
+    """``learn`` acts with the exploring policy: its first actions are those of R-MAX's greedy
+    policy (which differ from the deployment policy's), and the deployment twin is rebuilt after
+    every observed step (it is never stale)."""
+    model = CSRL("CSRL/PickupPlace-v0", seed=0).learn(2_000)
+    core = model.core
+    state = model._last_obs[0].tolist()
+    assert core.act(state) == model.predict(np.asarray(state), deterministic=False)[0]
+    twin = core.deployed()
+    assert core.deployed() is twin  # kept while nothing is learned
+    model.learn(10, reset_num_timesteps=False)
+    assert core.deployed() is not twin
+
+
+def test_evaluate_policy_and_eval_callback_get_the_deployment_policy():
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    model = CSRL("CSRL/PickupPlace-v0", seed=0).learn(6_000)
+    env = Monitor(gym.make("CSRL/PickupPlace-v0"))
+    env.reset(seed=0)
+    deployed, _ = evaluate_policy(model, env, n_eval_episodes=20, deterministic=True)
+    start = np.asarray(env.reset(seed=1)[0])
+    calls = []
+    original = model.core.deployed_actions
+
+    def spy(states):
+        calls.append(len(states))
+        return original(states)
+
+    model.core.deployed_actions = spy
+    callback = EvalCallback(Monitor(gym.make("CSRL/PickupPlace-v0")), eval_freq=50, n_eval_episodes=2, verbose=0)
+    model.learn(100, callback=callback, reset_num_timesteps=False)
+    assert calls and np.isfinite(callback.last_mean_reward)
+    assert np.isfinite(deployed) and model.action_space.contains(int(model.predict(start, deterministic=True)[0]))
