@@ -9,6 +9,10 @@
   :mod:`csrl_envs.pickup_place_n` (``optimal_return``, ``optimal_mean_return``).
 - ``CSRL/Household-v0``: the household robot (20x20 house, four rooms, ten chores,
   :class:`HouseholdEnv`), wrapped with its Multi-CSRL hierarchy and capped at 1000 steps.
+
+The environment classes carry the same hierarchy, DBN and MAXQ hierarchy in their
+``metadata`` when made directly (``CSRL(PickupPlaceEnv())``). For gymnasium's own
+``Taxi-v4``, :mod:`csrl_envs.taxi` has the wrappers (:data:`GYMNASIUM_WRAPPERS`).
 """
 
 import gymnasium
@@ -35,6 +39,7 @@ from .pickup_place_n import (
 
 __all__ = [
     "ACTION_NAMES",
+    "GYMNASIUM_WRAPPERS",
     "FEATURES",
     "ExactModel",
     "TabularMDP",
@@ -54,6 +59,11 @@ __all__ = [
     "pickup_place_n_features",
     "pickup_place_n_hierarchy",
 ]
+
+GYMNASIUM_WRAPPERS = {"Taxi-v4": ("csrl_envs.taxi:TaxiHierarchy", "csrl_envs.taxi:TaxiFeatures")}
+"""gymnasium id -> the wrappers this package ships for it, ``module:callable``: the one giving it
+a CSRL hierarchy and its DBN (CSRL, Factored R-MAX), and the one giving it a MAXQ hierarchy
+(R-MAXQ); ``csrl-train --wrapper`` names them when such an env lacks what the algorithm needs."""
 
 _REGISTRATIONS = {
     "CSRL/Household-v0": "csrl_envs.household:make_household",

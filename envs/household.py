@@ -369,6 +369,11 @@ class HouseholdEnv(gym.Env):
     (cell, orientation) pairs (:func:`navigation_tables`) and the exact optimal mean return
     (:meth:`optimal_mean_return`).
 
+    Every instance carries its Multi-CSRL hierarchy, its true DBN and its MAXQ hierarchy's
+    function (which says why MAXQ cannot express the domain) in ``env.metadata``
+    (``"csrl_hierarchy"``, ``"csrl_dbn"``, ``"csrl_maxq_hierarchy"``), however it is made:
+    ``CSRL(HouseholdEnv())`` finds them as the registered id does.
+
     ## Map
 
         ###V#########D###S####      y = 20 (border)
@@ -528,6 +533,7 @@ class HouseholdEnv(gym.Env):
         self._values: np.ndarray | None = None  # cached DP tables of optimal_value()
         self._dist: np.ndarray | None = None
         self._tables: NavigationTables | None = None
+        self.metadata = {**type(self).metadata, **household_metadata()}
 
     # -- state access --------------------------------------------------------------------
 
@@ -842,11 +848,22 @@ def fixed_room_order(state: dict[str, int]) -> str | None:
     return f"goto_{left[0]}"
 
 
+def household_metadata() -> dict[str, Any]:
+    """What a :class:`HouseholdEnv` carries in its ``metadata`` for sb3_csrl, under the keys of
+    :mod:`sb3_csrl.wrappers`: the Multi-CSRL hierarchy, the true DBN and the MAXQ hierarchy's
+    function (:func:`maxq_hierarchy`, which says why there is none). ``slip`` and ``sparse``
+    change none of them."""
+    from sb3_csrl.wrappers import carried_metadata
+
+    return carried_metadata(household_hierarchy(), dbn=household_dbn(), maxq_hierarchy=maxq_hierarchy)
+
+
 def make_household(**kwargs: Any) -> gym.Env:
-    """The registered entry point: :class:`HouseholdEnv` wrapped with its CSRL hierarchy."""
+    """The registered entry point: :class:`HouseholdEnv` in a :class:`~sb3_csrl.HierarchyWrapper`
+    of the hierarchy it carries (:func:`household_metadata`)."""
     from sb3_csrl.wrappers import HierarchyWrapper
 
-    return HierarchyWrapper(HouseholdEnv(**kwargs), household_hierarchy(), dbn=household_dbn(), maxq_hierarchy=maxq_hierarchy)
+    return HierarchyWrapper(HouseholdEnv(**kwargs))
 
 
 MAXQ_CANNOT_EXPRESS = (

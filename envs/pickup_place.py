@@ -262,6 +262,10 @@ class PickupPlaceEnv(gym.Env):
     R-MAX, for comparisons with their numbers), and :meth:`exact_model` returns the full
     transition table.
 
+    Every instance carries its CSRL hierarchy, its true DBN and its MAXQ hierarchy in
+    ``env.metadata`` (``"csrl_hierarchy"``, ``"csrl_dbn"``, ``"csrl_maxq_hierarchy"``), however
+    it is made: ``CSRL(PickupPlaceEnv())`` finds them as the registered id does.
+
     ## Map
 
         +-------------------+
@@ -387,6 +391,7 @@ class PickupPlaceEnv(gym.Env):
         self.held = 0
         self.destination = 1
         self.last_action: int | None = None
+        self.metadata = {**type(self).metadata, **pickup_place_metadata()}
 
     # -- state access --------------------------------------------------------------------
 
@@ -648,11 +653,21 @@ def pickup_place_hierarchy() -> Hierarchy:
     )
 
 
+def pickup_place_metadata() -> dict[str, Any]:
+    """What a :class:`PickupPlaceEnv` carries in its ``metadata`` for sb3_csrl, under the keys
+    of :mod:`sb3_csrl.wrappers`: the CSRL hierarchy, the true DBN and the MAXQ hierarchy (a
+    function, built when R-MAXQ asks for it). The rewards (``sparse``) change none of them."""
+    from sb3_csrl.wrappers import carried_metadata
+
+    return carried_metadata(pickup_place_hierarchy(), dbn=pickup_place_dbn(), maxq_hierarchy=maxq_hierarchy)
+
+
 def make_pickup_place(**kwargs: Any) -> gym.Env:
-    """The registered entry point: :class:`PickupPlaceEnv` wrapped with its CSRL hierarchy."""
+    """The registered entry point: :class:`PickupPlaceEnv` in a :class:`~sb3_csrl.HierarchyWrapper`
+    of the hierarchy it carries (:func:`pickup_place_metadata`)."""
     from sb3_csrl.wrappers import HierarchyWrapper
 
-    return HierarchyWrapper(PickupPlaceEnv(**kwargs), pickup_place_hierarchy(), dbn=pickup_place_dbn(), maxq_hierarchy=maxq_hierarchy)
+    return HierarchyWrapper(PickupPlaceEnv(**kwargs))
 
 
 def maxq_hierarchy() -> MaxQHierarchy:

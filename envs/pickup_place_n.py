@@ -132,6 +132,10 @@ class PickupPlaceNEnv(gym.Env):
     returns from the problem's structure and :meth:`exact_optimal_return` gives the optimum from
     the current state.
 
+    Every instance carries the CSRL hierarchy, true DBN and MAXQ hierarchy of its ``n_objects`` in
+    ``env.metadata`` (``"csrl_hierarchy"``, ``"csrl_dbn"``, ``"csrl_maxq_hierarchy"``), however
+    it is made: ``CSRL(PickupPlaceNEnv(3))`` finds them as the registered id does.
+
     ## Map
 
         +-------------------+
@@ -270,6 +274,7 @@ class PickupPlaceNEnv(gym.Env):
         self._state = [0] + [0, WAITING, 1] * self.n_objects
         self._undelivered = self.n_objects
         self.last_action: int | None = None
+        self.metadata = {**type(self).metadata, **pickup_place_n_metadata(self.n_objects)}
 
     # -- state access --------------------------------------------------------------------
 
@@ -740,15 +745,26 @@ def pickup_place_n_hierarchy(n_objects: int) -> Hierarchy:
     )
 
 
-def make_pickup_place_n(n_objects: int = 3, **kwargs: Any) -> gym.Env:
-    """The entry point of ``CSRL/PickupPlaceN-v0``: :class:`PickupPlaceNEnv` wrapped with its CSRL hierarchy."""
-    from sb3_csrl.wrappers import HierarchyWrapper
+def pickup_place_n_metadata(n_objects: int) -> dict[str, Any]:
+    """What a :class:`PickupPlaceNEnv` of ``n_objects`` objects carries in its ``metadata`` for
+    sb3_csrl, under the keys of :mod:`sb3_csrl.wrappers`: the CSRL hierarchy, the true DBN and
+    the MAXQ hierarchy (a function, built when R-MAXQ asks for it), all for that many objects.
+    The rewards (``sparse``) change none of them."""
+    from sb3_csrl.wrappers import carried_metadata
 
     n = _check_n_objects(n_objects)
-    return HierarchyWrapper(
-        PickupPlaceNEnv(n_objects=n, **kwargs), pickup_place_n_hierarchy(n), dbn=pickup_place_n_dbn(n),
+    return carried_metadata(
+        pickup_place_n_hierarchy(n), dbn=pickup_place_n_dbn(n),
         maxq_hierarchy=functools.partial(maxq_hierarchy, n),  # picklable, for SubprocVecEnv
     )
+
+
+def make_pickup_place_n(n_objects: int = 3, **kwargs: Any) -> gym.Env:
+    """The entry point of ``CSRL/PickupPlaceN-v0``: :class:`PickupPlaceNEnv` in a
+    :class:`~sb3_csrl.HierarchyWrapper` of the hierarchy it carries (:func:`pickup_place_n_metadata`)."""
+    from sb3_csrl.wrappers import HierarchyWrapper
+
+    return HierarchyWrapper(PickupPlaceNEnv(n_objects=_check_n_objects(n_objects), **kwargs))
 
 
 def make_pickup_place_2(**kwargs: Any) -> gym.Env:

@@ -7,13 +7,19 @@ model.
 
 Example: ``csrl-train --env CSRL/PickupPlace-v0 --timesteps 50000`` (``--algo factored_rmax``,
 ``factored_epsilon_greedy`` or ``rmaxq`` for the baselines: the ids of ``sb3_csrl.ALGORITHMS``).
+An env that carries no hierarchy takes one from ``--wrapper module:callable`` (e.g.
+``--env Taxi-v4 --wrapper csrl_envs.taxi:TaxiHierarchy``) or ``--hierarchy module:object``,
+or runs the flat default (R-MAX) given ``--r-max``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import time
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -21,6 +27,11 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 import sb3_csrl
+from sb3_csrl.factored_rmax import FactoredRMAX
+from sb3_csrl.hierarchy import Hierarchy, HierarchyError
+from sb3_csrl.maxq import MaxQHierarchy
+from sb3_csrl.rmaxq import RMAXQ
+from sb3_csrl.wrappers import find_dbn, find_hierarchy, find_maxq_hierarchy
 
 
 
@@ -124,25 +135,155 @@ def plot_learning_curve(
     plt.close(fig)
 
 
+def import_object(spec: str) -> Any:
+    """The object ``module:name`` (or rl-zoo's ``module.name``) names, for ``--wrapper`` and
+    ``--hierarchy``; an ``argparse`` error (exit code 2) saying what could not be imported."""
+    module_name, sep, name = spec.partition(":")
+    if not sep:
+        module_name, _, name = spec.rpartition(".")
+    if not module_name or not name:
+        raise argparse.ArgumentTypeError(f"{spec!r} is not module:name (e.g. csrl_envs.taxi:TaxiHierarchy)")
+    try:
+        obj: Any = importlib.import_module(module_name)
+    except ImportError as e:
+        raise argparse.ArgumentTypeError(f"{spec!r}: cannot import module {module_name!r} ({e})") from None
+    for part in name.split("."):
+        if not hasattr(obj, part):
+            raise argparse.ArgumentTypeError(f"{spec!r}: module {module_name!r} has no attribute {name!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def _callable_object(spec: str) -> Callable[..., Any]:
+    """``--wrapper``: an imported callable (the wrapper class or function)."""
+    obj = import_object(spec)
+    if not callable(obj):
+        raise argparse.ArgumentTypeError(f"{spec!r} is a {type(obj).__name__}, not a callable env -> wrapped env")
+    return obj
+
+
+def _hierarchy_object(spec: str) -> Hierarchy | MaxQHierarchy:
+    """``--hierarchy``: an imported Hierarchy or MaxQHierarchy, or what an imported callable returns."""
+    obj = import_object(spec)
+    if callable(obj) and not isinstance(obj, (Hierarchy, MaxQHierarchy)):
+        obj = obj()
+    if not isinstance(obj, (Hierarchy, MaxQHierarchy)):
+        raise argparse.ArgumentTypeError(
+            f"{spec!r} gave a {type(obj).__name__}; it must be a sb3_csrl.Hierarchy (csrl, factored_*) or a "
+            f"sb3_csrl.MaxQHierarchy (rmaxq), or a callable returning one"
+        )
+    return obj
+
+
+def _wrapper_hint(env_id: str, maxq: bool) -> str:
+    """The ``--wrapper`` this package ships for a gymnasium id, as a hint, or ``''``."""
+    import csrl_envs
+
+    shipped = csrl_envs.GYMNASIUM_WRAPPERS.get(env_id)
+    return f" (for {env_id}: --wrapper {shipped[1 if maxq else 0]})" if shipped else ""
+
+
+def make_env(env_id: str, wrapper: Callable[[gym.Env], gym.Env] | None) -> gym.Env:
+    """``gym.make(env_id)``, through ``wrapper`` if given (the training and the evaluation env alike)."""
+    env = gym.make(env_id)
+    if wrapper is not None:
+        env = wrapper(env)
+        if not isinstance(env, gym.Env):
+            raise HierarchyError(f"--wrapper returned a {type(env).__name__}, not a gymnasium env")
+    return env
+
+
+def algorithm_kwargs(
+    algo: type, env: gym.Env, env_id: str, hierarchy: Hierarchy | MaxQHierarchy | None, r_max: float | None
+) -> dict[str, Any]:
+    """The keyword arguments ``hierarchy``/``maxq_hierarchy`` and ``r_max`` of ``algo`` on ``env``,
+    checked first so that what is missing (a hierarchy, a DBN, r_max) is said in the command's
+    own terms (``--hierarchy``, ``--wrapper``, ``--r-max``) instead of in the constructor's."""
+    name = algo.__name__
+    kwargs: dict[str, Any] = {} if r_max is None else {"r_max": r_max}
+    if issubclass(algo, RMAXQ):
+        if hierarchy is not None and not isinstance(hierarchy, MaxQHierarchy):
+            raise HierarchyError(f"--hierarchy gave a {type(hierarchy).__name__}; {name} needs a sb3_csrl.MaxQHierarchy")
+        maxq = hierarchy if hierarchy is not None else find_maxq_hierarchy(env)  # may say why there is none
+        if maxq is None:
+            raise HierarchyError(
+                f"{env_id} carries no MAXQ hierarchy (env.metadata['csrl_maxq_hierarchy']), which {name} needs: give "
+                f"--hierarchy module:object (a MaxQHierarchy) or --wrapper module:callable{_wrapper_hint(env_id, True)}"
+            )
+        if hierarchy is not None:
+            kwargs["maxq_hierarchy"] = hierarchy
+        if r_max is None and maxq.r_max is None:
+            raise HierarchyError("the MAXQ hierarchy has no r_max (the largest one-step reward): give --r-max R")
+        return kwargs
+    if hierarchy is not None and not isinstance(hierarchy, Hierarchy):
+        raise HierarchyError(f"--hierarchy gave a {type(hierarchy).__name__}; {name} needs a sb3_csrl.Hierarchy")
+    carried = hierarchy if hierarchy is not None else find_hierarchy(env)
+    if hierarchy is not None:
+        kwargs["hierarchy"] = hierarchy
+    if issubclass(algo, FactoredRMAX) and (carried is None or carried.dbn is None) and find_dbn(env) is None:
+        raise HierarchyError(
+            f"{env_id} carries no DBN (env.metadata['csrl_dbn']), which {name} needs: give --wrapper module:callable "
+            f"returning HierarchyWrapper(env, hierarchy, dbn=...){_wrapper_hint(env_id, False)}, or --hierarchy "
+            f"module:object with Hierarchy(..., dbn=...)"
+        )
+    if r_max is None and carried is None:
+        raise HierarchyError(
+            f"no hierarchy found: {env_id} carries none (env.metadata['csrl_hierarchy']), so {name} would run the flat "
+            f"default (one task over every feature), and r_max (the largest one-step reward) is unknown: give --r-max R "
+            f"for the flat default, or a hierarchy with --wrapper module:callable{_wrapper_hint(env_id, False)} or "
+            f"--hierarchy module:object"
+        )
+    if r_max is None and carried.r_max is None:
+        raise HierarchyError("the hierarchy has no r_max (the largest one-step reward): give --r-max R")
+    return kwargs
+
+
+def stats_line(stats: dict[str, float]) -> str | None:
+    """The learning figures of a model's ``core.stats()`` worth a line: CSRL's known parent-action
+    pairs and re-plans, R-MAXQ's known (state, action) pairs and solves; ``None`` for others."""
+    if "known_fraction" in stats:
+        return (
+            f"  known parent-action pairs {stats['known_fraction']:.1%}, {int(stats['replans'])} re-plans "
+            f"({stats['planning_time']:.2f} s planning)"
+        )
+    if "known_pairs" in stats:
+        return (
+            f"  known (state, action) pairs {int(stats['known_pairs'])} of {int(stats['visited_pairs'])} visited, "
+            f"{int(stats['solves'])} solves ({stats['planning_time']:.2f} s planning)"
+        )
+    return None
+
+
 def train_main(argv: list[str] | None = None) -> None:
     """The ``csrl-train`` command: train, print the result next to the optimum, save (see the module docstring)."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="csrl-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="CSRL/PickupPlace-v0", help="registered gymnasium id")
     parser.add_argument("--algo", default="csrl", choices=list(sb3_csrl.ALGORITHMS))
     parser.add_argument("--timesteps", type=int, default=50_000)
     parser.add_argument("--m", type=int, default=1, help="exploration threshold")
     parser.add_argument("--gamma", type=float, default=0.99)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--r-max", type=float, default=None,
+                        help="the largest one-step reward (default: the hierarchy's; needed for an env without one)")
+    parser.add_argument("--hierarchy", type=_hierarchy_object, default=None, metavar="MODULE:OBJECT",
+                        help="a sb3_csrl.Hierarchy (rmaxq: a MaxQHierarchy), or a callable returning one")
+    parser.add_argument("--wrapper", type=_callable_object, default=None, metavar="MODULE:CALLABLE",
+                        help="called with the gym env, returns the env to train and evaluate on "
+                             "(e.g. csrl_envs.taxi:TaxiHierarchy for Taxi-v4)")
     parser.add_argument("--tensorboard-log", default="runs", help="TensorBoard folder ('' for none)")
     parser.add_argument("--out", default="results", help="folder for the learning curve and the saved model")
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--progress-bar", action="store_true")
     args = parser.parse_args(argv)
 
-    os.makedirs(args.out, exist_ok=True)
-    env = gym.make(args.env)
     algo = sb3_csrl.ALGORITHMS[args.algo]
-    model = algo(env, m=args.m, gamma=args.gamma, seed=args.seed, tensorboard_log=args.tensorboard_log or None, verbose=0)
+    try:  # what the env and the options lack is a usage error: one line, exit code 2
+        env = make_env(args.env, args.wrapper)
+        kwargs = algorithm_kwargs(algo, env, args.env, args.hierarchy, args.r_max)
+        model = algo(env, m=args.m, gamma=args.gamma, seed=args.seed, tensorboard_log=args.tensorboard_log or None, verbose=0, **kwargs)
+    except (gym.error.Error, ValueError) as e:  # HierarchyError is a ValueError
+        parser.error(f"{algo.__name__} on {args.env}: {e}")
+    os.makedirs(args.out, exist_ok=True)
     print(f"Training {algo.__name__} on {args.env} for {args.timesteps} steps (m={args.m}, gamma={args.gamma}, seed={args.seed})")
     start = time.perf_counter()
     model.learn(total_timesteps=args.timesteps, progress_bar=args.progress_bar)
@@ -151,23 +292,20 @@ def train_main(argv: list[str] | None = None) -> None:
     lengths = np.asarray(model.env.env_method("get_episode_lengths")[0], dtype=np.int64)
     print(f"  {model.num_timesteps} steps, {len(returns)} episodes in {wall:.1f} s")
     core = getattr(model, "core", None)
-    if core is not None:
-        stats = core.stats()
-        print(
-            f"  known parent-action pairs {stats['known_fraction']:.1%}, {int(stats['replans'])} re-plans "
-            f"({stats['planning_time']:.2f} s planning)"
-        )
+    line = stats_line(core.stats()) if core is not None else None
+    if line is not None:
+        print(line)
 
     optimal = None
     exact_model = getattr(env.unwrapped, "exact_model", None)
-    if exact_model is not None:
+    if exact_model is not None and env.observation_space == env.unwrapped.observation_space:  # not under a decoder
         exact = exact_model()
         optimal = exact.optimal_mean_return()
         for name, deterministic in (("Deployment policy", True), ("Exploring policy ", False)):
             achieved = float(exact.evaluate(lambda features: model.predict(features, deterministic=deterministic)[0]).mean())
             print(f"{name} (predict deterministic={deterministic}), exact mean return over all "
                   f"{len(exact.initial_states)} start states: {achieved:.4f}   (optimal {optimal:.4f})")
-    eval_env = Monitor(gym.make(args.env))
+    eval_env = Monitor(make_env(args.env, args.wrapper))
     eval_env.reset(seed=args.seed)  # the same evaluation starts on every run with this seed
     mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
     print(f"evaluate_policy over {args.eval_episodes} episodes: {mean:.2f} +/- {std:.2f}"

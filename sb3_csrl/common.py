@@ -61,6 +61,40 @@ def check_positive_float(name: str, value: Any) -> float:
     return number
 
 
+def check_gamma(gamma: Any) -> float:
+    """The discount factor as a float in (0, 1): 1 or more has no finite values (value
+    iteration would not end), 0 or less is no discounting an MDP means."""
+    number = check_finite("gamma (the discount factor)", gamma)
+    if not 0.0 < number < 1.0:
+        raise ValueError(f"gamma (the discount factor) must lie in (0, 1), got {gamma!r}")
+    return number
+
+
+def check_seed(seed: Any) -> int | None:
+    """A seed as SB3 takes it: ``None`` or an integer >= 0."""
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
+    return int(seed)
+
+
+def check_verbose(verbose: Any) -> int:
+    """SB3's verbosity: 0 (silent), 1 (training figures) or 2 (debug)."""
+    if isinstance(verbose, bool) or not isinstance(verbose, (int, np.integer)) or verbose not in (0, 1, 2):
+        raise ValueError(f"verbose must be 0 (silent), 1 (training figures) or 2 (debug), got {verbose!r}")
+    return int(verbose)
+
+
+def check_folder(name: str, value: Any) -> str | None:
+    """``None`` or a folder path (str or os.PathLike), as a str."""
+    if value is None:
+        return None
+    if not isinstance(value, (str, os.PathLike)) or os.fspath(value) == "":
+        raise ValueError(f"{name} must be None or a folder path, got {value!r}")
+    return os.fspath(value)
+
+
 def check_timesteps(total_timesteps: Any) -> int:
     """``learn``'s step budget as an int >= 0 (``1e5`` is fine, ``1.5``, ``-100`` or NaN are not)."""
     try:
@@ -123,11 +157,22 @@ class _NoSection:
         return None
 
 
-def resolve_r_max(r_max: float | None, spec: Any, algorithm: str, spec_class: str) -> float | None:
+def resolve_r_max(r_max: float | None, spec: Any, algorithm: str, spec_class: str, flat_default: bool = False) -> float | None:
     """The largest one-step reward: given, else the hierarchy's (``spec.r_max``); a clear
-    error when neither says (``None`` only while no hierarchy is known yet: ``load``)."""
+    error when neither says (``None`` only while no hierarchy is known yet: ``load``).
+
+    :param flat_default: ``spec`` is the flat default of an env that carries no hierarchy,
+        which the error then says
+    """
     r_max = r_max if r_max is not None else (spec.r_max if spec is not None else None)
     if spec is not None and r_max is None:
+        if flat_default:
+            raise ValueError(
+                f"r_max (the largest one-step reward, for R-MAX optimism) is unknown: no hierarchy found on the "
+                f"environment (env.metadata['csrl_hierarchy']), so {algorithm} runs the flat default (one task over "
+                f"every feature), which cannot know it: give {algorithm}(..., r_max=...), or a hierarchy with its r_max "
+                f"(HierarchyWrapper(env, Hierarchy(..., r_max=...)), or {algorithm}(..., hierarchy=...))"
+            )
         raise ValueError(f"r_max (the largest one-step reward, for R-MAX optimism) is unknown: give {algorithm}(..., r_max=...) or {spec_class}(..., r_max=...)")
     if r_max is not None:
         r_max = check_finite("r_max (the largest one-step reward)", r_max)
@@ -160,6 +205,39 @@ def split_policy_env(cls: type, policy: Any, env: Any) -> tuple[Any, Any]:
     if env is None and not (isinstance(policy, type) or (isinstance(policy, str) and policy in aliases)):
         policy, env = "TabularPolicy", policy  # Algorithm(env)
     return policy, env
+
+
+class ObservationError(ValueError):
+    """An observation that is not a vector of whole, finite numbers (refused before any cast)."""
+
+
+class _CheckObservations(gym.Wrapper):
+    """Refuse a fractional, NaN or infinite observation before ``DummyVecEnv`` casts it into its
+    integer buffer (which would learn ``2.5`` as 2 and NaN as a huge negative number)."""
+
+    def _checked(self, observation: Any) -> Any:
+        if type(observation) is int or (isinstance(observation, np.ndarray) and observation.dtype.kind in "iub"):
+            return observation  # the common case: already whole numbers
+        values = np.asarray(observation)
+        if values.dtype.kind == "f":
+            bad = ~np.isfinite(values) | (values != np.round(values))
+            if bad.any():
+                i = int(np.flatnonzero(bad.ravel())[0])
+                raise ObservationError(
+                    f"the environment returned observation {values.tolist()}: value {float(values.ravel()[i])!r} at index {i} "
+                    f"is not a whole finite number, so it is no value of {self.observation_space}"
+                )
+        elif values.dtype.kind not in "iub":
+            raise ObservationError(f"the environment returned observation {observation!r}, not numbers of {self.observation_space}")
+        return observation
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        observation, info = self.env.reset(**kwargs)
+        return self._checked(observation), info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        return self._checked(observation), reward, terminated, truncated, info
 
 
 class TabularModelBased(BaseAlgorithm):
@@ -196,9 +274,10 @@ class TabularModelBased(BaseAlgorithm):
         learning_rate: float = 0.0,
     ) -> None:
         policy, env = split_policy_env(type(self), policy, env)
-        check_positive_int("m (the exploration threshold)", m)
-        if not (0.0 < float(gamma) < 1.0):
-            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
+        m, gamma = check_positive_int("m (the exploration threshold)", m), check_gamma(gamma)
+        seed, verbose = check_seed(seed), check_verbose(verbose)
+        stats_window_size = check_positive_int("stats_window_size", stats_window_size)
+        tensorboard_log = check_folder("tensorboard_log", tensorboard_log)
         if isinstance(env, str):
             env = gym.make(env)  # no render mode: learning never renders (SB3 would ask for "rgb_array")
         if isinstance(env, VecEnv) and env.num_envs > 1:
@@ -221,6 +300,27 @@ class TabularModelBased(BaseAlgorithm):
         self._rng_state: dict[str, Any] | None = None
         self._warned_r_max = False
         self._allow_callables = True  # the hierarchy spec is the caller's own; load(safe=True) sets False
+
+    def _check_settings(self) -> None:
+        """One validation of every setting, wherever it came from (the constructor, a saved
+        file's data, ``load(**kwargs)``): run first thing in ``_setup_model``, before anything
+        is built from them. Subclasses check their own settings on top."""
+        self.m = check_positive_int("m (the exploration threshold)", self.m)
+        self.gamma = check_gamma(self.gamma)
+        self.seed = check_seed(self.seed)
+        self.verbose = check_verbose(self.verbose)
+        self.tensorboard_log = check_folder("tensorboard_log", self.tensorboard_log)
+        self._stats_window_size = check_positive_int("stats_window_size", self._stats_window_size)
+        if getattr(self, "r_max", None) is not None:
+            self.r_max = check_finite("r_max (the largest one-step reward)", self.r_max)
+
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """SB3's wrapping (Monitor, DummyVecEnv) with the observations checked first: a user's
+        own VecEnv casts them itself, so there only ``predict``'s and the step's checks apply."""
+        if not isinstance(env, VecEnv):
+            env = _CheckObservations(env)
+        return BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
 
     @classmethod
     def _multi_env_message(cls, n: int) -> str:
@@ -262,6 +362,16 @@ class TabularModelBased(BaseAlgorithm):
 
     def _before_step(self) -> None:
         """Hook run before every action (CSRL sets its exploration rate here)."""
+
+    def _abandon_step(self, before: Any) -> None:
+        """A step failed (an exception or Ctrl-C inside ``act``, ``env.step`` or the checks):
+        put the learner's generator and counters back as they were before its action was
+        chosen, and have the next ``learn`` reset the env (the episode in flight, and a
+        ``Monitor`` that may need a reset, are abandoned)."""
+        self.core.restore_acting_state(before)
+        if hasattr(self.core, "reset_tasks"):
+            self.core.reset_tasks()
+        self._last_obs = None
 
     def _step_failed(self, message: str) -> ValueError:
         """The error for an observed step that cannot be learned: nothing of it was counted,
@@ -342,12 +452,20 @@ class TabularModelBased(BaseAlgorithm):
             while self.num_timesteps < total_timesteps:
                 state = self._observed(obs[0], "the observation")
                 self._before_step()
-                action = core.act(state)
-                new_obs, rewards, dones, infos = env.step(np.array([action]))
-                done = bool(dones[0])
-                info = infos[0]
-                next_state = self._observed(info["terminal_observation"] if done else new_obs[0], "the next observation")
-                reward = self._observed_reward(rewards[0])
+                before = core.acting_state()
+                try:  # from "action chosen" to "transition checked": a failure records nothing
+                    action = core.act(state)
+                    new_obs, rewards, dones, infos = env.step(np.array([action]))
+                    done = bool(dones[0])
+                    info = infos[0]
+                    next_state = self._observed(info["terminal_observation"] if done else new_obs[0], "the next observation")
+                    reward = self._observed_reward(rewards[0])
+                except ObservationError as e:
+                    self._abandon_step(before)
+                    raise self._step_failed(str(e)) from None
+                except BaseException:
+                    self._abandon_step(before)
+                    raise
                 terminated = done and not info.get("TimeLimit.truncated", False)
                 with whole:  # the step's bookkeeping is done whole: a Ctrl-C waits for its end
                     core.observe(state, action, reward, next_state, terminated, done)
@@ -419,11 +537,15 @@ class TabularModelBased(BaseAlgorithm):
         return f"{cls.log_prefix}_algorithm"
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_allow_callables"]
+        return [*super()._excluded_save_params(), "_allow_callables", "_loading"]
 
     def save(self, path: str | os.PathLike | Any, exclude: Any = None, include: Any = None) -> None:
-        """Save atomically: the zip is written beside ``path`` and moved over it when complete
-        (an existing file keeps its mode; a new one gets the umask's)."""
+        """Save atomically: the zip is written beside ``path`` (through a symlink: beside its
+        target), flushed to disk and moved over it when complete, so a crash at any point
+        leaves the previous file whole. An existing file keeps its mode and, where permitted,
+        its owner; a new one gets the umask's mode. A crashed save's temporary file is removed
+        by the next save to the same path. (A hard link to the old file keeps the old model:
+        replacing a file atomically gives it a new inode.)"""
         self._rng_state = self.rng.bit_generator.state
         setattr(self, self._format_key(), self.format_version)
         setattr(self, self._algorithm_key(), type(self).__name__)
@@ -435,15 +557,28 @@ class TabularModelBased(BaseAlgorithm):
             raise ValueError(f"save() needs a file name, got {path!r}")
         if not path.endswith(".zip"):
             path += ".zip"
-        folder = os.path.dirname(os.path.abspath(path))
+        target = os.path.realpath(path)  # a symlink is followed: its target gets the new model
+        folder, base = os.path.split(target)
+        prefix = f".{base}.saving-"
         tmp = None
         try:
             os.makedirs(folder, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=".saving-", suffix=".zip", dir=folder)
+            _remove_stale_saves(folder, prefix)
+            fd, tmp = tempfile.mkstemp(prefix=f"{prefix}{os.getpid()}-", suffix=".zip", dir=folder)
             os.close(fd)
             super().save(tmp, exclude, include)
-            os.chmod(tmp, stat.S_IMODE(os.stat(path).st_mode) if os.path.exists(path) else 0o666 & ~_umask())
-            os.replace(tmp, path)
+            old = os.stat(target) if os.path.exists(target) else None
+            os.chmod(tmp, stat.S_IMODE(old.st_mode) if old is not None else 0o666 & ~_umask())
+            if old is not None and (old.st_uid, old.st_gid) != (os.getuid(), os.getgid()):
+                try:
+                    os.chown(tmp, old.st_uid, old.st_gid)
+                except PermissionError:
+                    pass  # only the owner's privileges can keep another owner
+            with open(tmp, "rb") as f:
+                os.fsync(f.fileno())
+            os.replace(tmp, target)
+            tmp = None
+            _fsync_folder(folder)
         except OSError as e:
             message = f"cannot save the model to {path!r}: {e.strerror or e}"
             raise (type(e)(e.errno, message) if e.errno is not None else type(e)(message)) from e
@@ -460,34 +595,83 @@ class TabularModelBased(BaseAlgorithm):
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
-        safe: bool = False,
+        safe: bool = True,
+        env_from_file: bool = False,
         **kwargs: Any,
     ) -> SelfTabular:
-        """Load a saved model; a truncated, foreign or another algorithm's zip raises a clear
-        ValueError before anything in it is unpickled.
+        """Load a saved model. A truncated, foreign or another algorithm's zip, a setting out of
+        range (in the file's data or in ``kwargs``) or counts that cannot be (``core.pth``)
+        raise a ValueError naming the file and the key, before anything is unpickled.
 
-        :param safe: unpickle nothing: our part of the file (counts, hierarchy, learner state)
-            is plain arrays and JSON, and SB3's pickled entries are rebuilt instead (the spaces
-            from ``env`` or the hierarchy, the policy class) or dropped (the last observation
-            and the episode statistics: the next ``learn`` starts a new episode). A hierarchy
-            with callable conditions, or a setting saved pickled (a callable ``epsilon`` or
+        :param safe: (default) unpickle nothing: our part of the file (counts, hierarchy,
+            learner state) is plain arrays and JSON, and SB3's pickled entries are rebuilt
+            instead (the spaces from ``env`` or the hierarchy, the policy class) or dropped (the
+            last observation and the episode statistics: the next ``learn`` starts a new
+            episode; the file's ``tensorboard_log``: give it here to log). A hierarchy with
+            callable conditions, or a setting saved pickled (a callable ``epsilon`` or
             ``task_order``), is refused unless given as a keyword argument here.
-        :param kwargs: settings to replace on the loaded model (SB3's ``load``)
+            ``safe=False`` unpickles them: only for files you trust (unpickling runs code).
+        :param env_from_file: without ``env``, build the environment the file names (only a
+            registered gymnasium id without a module prefix: ``"module:Id"`` would import code)
+        :param kwargs: settings to replace on the loaded model (SB3's ``load``), checked as
+            the constructor checks them
         """
-        raw, source = cls._read_saved(path)
+        raw, source, name = cls._read_saved(path)
+        if env is None and env_from_file:
+            env = cls._env_from_file(raw, name)
+        if env is not None:
+            cls._check_saved_spaces(raw, env, name)
         cls._check_saved_structure(raw, env, kwargs)
         kwargs.pop("hierarchy", None)
+        objects: dict[str, Any] = {}
+        if "env" in raw:  # never saved by us; SB3 would hand it to gym.make, and keep it over ours
+            env = objects["env"] = None if env is None else cls._wrap_env(env)
         if safe:
-            custom_objects = {**cls._safe_objects(raw, env, kwargs), **(custom_objects or {})}
-        return super().load(
-            source, env=env, device=device, custom_objects=custom_objects, print_system_info=print_system_info,
-            force_reset=force_reset, _allow_callables=not safe, **kwargs,
-        )
+            objects.update(cls._safe_objects(raw, env, kwargs))
+            objects.setdefault("tensorboard_log", kwargs.get("tensorboard_log"))
+        custom_objects = {**objects, **(custom_objects or {})}
+        try:
+            model = super().load(
+                source, env=env, device=device, custom_objects=custom_objects, print_system_info=print_system_info,
+                force_reset=force_reset, _allow_callables=not safe, _loading=True, **kwargs,
+            )
+            model._loading = False
+            return model
+        except _BadSavedState as e:
+            raise ValueError(f"{name}: core.pth: {e.__cause__}") from e.__cause__
+        except ValueError as e:
+            if str(e).startswith(name):
+                raise
+            origin = "the load() keywords" if any(k in str(e) for k in kwargs) else "the file's data"
+            raise type(e)(f"{name}: {e} (from {origin})") from e
 
     @classmethod
-    def _read_saved(cls, path: str | os.PathLike | Any) -> tuple[dict[str, Any], Any]:
+    def _env_from_file(cls, raw: dict[str, Any], name: str) -> Any:
+        """The env a file names, built if it is a registered gymnasium id without a module prefix."""
+        env_id = raw.get("env")
+        if env_id is None:
+            return None
+        if not isinstance(env_id, str) or ":" in env_id or env_id not in gym.registry:
+            raise ValueError(
+                f"{name} names the environment {env_id!r}; load(env_from_file=True) builds only a registered "
+                f"gymnasium id without a module prefix (a prefix imports a module): pass env= instead"
+            )
+        return gym.make(env_id)
+
+    def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto") -> None:
+        """SB3's ``set_parameters``, with the saved counts checked (:meth:`core.load_state_dict`
+        refuses what no learner could have counted) before any is used."""
+        try:
+            super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
+        except ValueError as e:
+            if not getattr(self, "_loading", False):
+                raise
+            raise _BadSavedState(str(e)) from e  # SB3's load would hide a ValueError behind a KeyError
+
+    @classmethod
+    def _read_saved(cls, path: str | os.PathLike | Any) -> tuple[dict[str, Any], Any, str]:
         """The zip's ``data`` as plain JSON (nothing unpickled), checked to be this algorithm's
-        in a version this code reads, and what to hand to SB3's ``load``."""
+        in a version this code reads, what to hand to SB3's ``load`` and the file's name."""
         if isinstance(path, (str, os.PathLike)):
             path = os.fspath(path)
             if not os.path.exists(path) and os.path.exists(path + ".zip"):
@@ -516,6 +700,10 @@ class TabularModelBased(BaseAlgorithm):
         saved_class = raw.get(cls._algorithm_key())
         if saved_class != cls.__name__:
             raise ValueError(f"{name} was saved by {saved_class}, not {cls.__name__}: load it with {saved_class}.load")
+        version = raw[key]
+        if isinstance(version, bool) or not isinstance(version, int):
+            raise ValueError(f"{name}: {key} must be an integer format version, got {version!r}")
+        cls._check_saved_kind(raw, name)
         if raw[key] > cls.format_version:
             raise ValueError(f"{name} was saved by a newer sb3-csrl (format {raw[key]} > {cls.format_version})")
         if raw[key] < cls.min_format_version:
@@ -523,7 +711,28 @@ class TabularModelBased(BaseAlgorithm):
                 f"{name} was saved by an older sb3-csrl (format {raw[key]}, this version reads {cls.min_format_version} "
                 f"and later): its model learned termination differently and cannot be continued; train it again"
             )
-        return raw, source
+        return raw, source, name
+
+    @classmethod
+    def _check_saved_kind(cls, raw: dict[str, Any], name: str) -> None:
+        """Hook: refuse a file whose content is another algorithm's whatever its label says."""
+
+    @classmethod
+    def _check_saved_spaces(cls, raw: dict[str, Any], env: GymEnv, name: str) -> None:
+        """Refuse an env whose observations or actions cannot be the file's features and actions
+        (before the env is used for anything: its own defaults would give a misleading error)."""
+        try:
+            features, n_actions = cls._saved_features(raw)
+        except (KeyError, TypeError, AttributeError) as e:
+            raise ValueError(f"{name} has no readable feature description ({e!r}): it is not a model this version saved") from None
+        obs, act = env.observation_space, env.action_space
+        nvec = [int(obs.n)] if isinstance(obs, gym.spaces.Discrete) else (
+            [int(n) for n in np.ravel(obs.nvec)] if isinstance(obs, gym.spaces.MultiDiscrete) else None)
+        if nvec != list(features.values()) or not isinstance(act, gym.spaces.Discrete) or int(act.n) != n_actions:
+            raise ValueError(
+                f"{name} is a model of features {features} and {n_actions} actions; the environment observes "
+                f"{obs} and acts in {act}: load it with the environment it was trained on"
+            )
 
     @classmethod
     def _check_saved_structure(cls, raw: dict[str, Any], env: GymEnv | None, kwargs: dict[str, Any]) -> None:
@@ -554,7 +763,7 @@ class TabularModelBased(BaseAlgorithm):
                 unresolved.append(key)
         if unresolved:
             raise ValueError(
-                f"the file holds {unresolved} pickled; load(safe=True) unpickles nothing: pass "
+                f"the file holds {unresolved} pickled; load unpickles nothing (safe=True, the default): pass "
                 f"{', '.join(f'{k}=...' for k in unresolved)} to load, or load with safe=False if you trust the file"
             )
         return objects
@@ -571,9 +780,54 @@ class TabularModelBased(BaseAlgorithm):
         return gym.spaces.MultiDiscrete(list(features.values()))
 
 
+class _BadSavedState(RuntimeError):
+    """A ``core.pth`` refused while loading (SB3's ``load`` lets a RuntimeError through as it is)."""
+
+
 _DROPPED_ON_SAFE_LOAD = ("_last_obs", "_last_original_obs", "_last_episode_starts", "ep_info_buffer", "ep_success_buffer")
 """SB3's pickled entries that ``load(safe=True)`` leaves out: the next ``learn`` resets the
 environment and starts its episode statistics anew."""
+
+
+def _remove_stale_saves(folder: str, prefix: str) -> None:
+    """Remove the temporary files of saves to this path whose process is gone (a kill -9
+    during a save; a save running in another process is left alone)."""
+    for name in os.listdir(folder):
+        if not name.startswith(prefix):
+            continue
+        pid = name[len(prefix):].split("-", 1)[0]
+        if pid.isdigit() and _process_alive(int(pid)):
+            continue
+        try:
+            os.remove(os.path.join(folder, name))
+        except FileNotFoundError:
+            pass
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # this process saves one file at a time: an earlier temp of its own is stale
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _fsync_folder(folder: str) -> None:
+    """Flush the folder's entry of the replaced file (where the OS allows opening folders)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _umask() -> int:

@@ -18,6 +18,28 @@ from sb3_csrl.hierarchy import Hierarchy, HierarchyError
 from sb3_csrl.wrappers import find_hierarchy
 
 
+def check_epsilon(epsilon: Any) -> float | Schedule:
+    """An exploration rate: a probability in [0, 1], or an SB3 schedule (a callable)."""
+    if callable(epsilon):
+        return epsilon
+    number = check_finite("epsilon (the exploration rate)", epsilon)
+    if not 0.0 <= number <= 1.0:
+        raise ValueError(f"epsilon (the exploration rate) must be a probability in [0, 1] or a schedule, got {epsilon!r}")
+    return number
+
+
+def check_task_order(task_order: Any) -> list[str] | Callable[[dict[str, int]], str] | None:
+    """``task_order`` as a list of task names (or the callable, or ``None``); a single string is
+    refused rather than read as its letters."""
+    if task_order is None or callable(task_order):
+        return task_order
+    if isinstance(task_order, (str, bytes)) or not isinstance(task_order, Sequence):
+        raise ValueError(f"task_order must be a list of root task names (or a callable state dict -> name), got {task_order!r}")
+    if not all(isinstance(name, str) for name in task_order):
+        raise ValueError(f"task_order must be a list of root task names, got {list(task_order)!r}")
+    return list(task_order)
+
+
 class CSRL(TabularModelBased):
     """Context-sensitive reinforcement learning: factored, model-based, hierarchical.
 
@@ -77,6 +99,8 @@ class CSRL(TabularModelBased):
         local value, take the one that reaches its goal soonest, so that subtasks reach their
         goals where only the root's goal pays (``False``: the paper's first-best choice, with
         which a task whose local reward is 0 everywhere acts arbitrarily)
+    :param allow_callables: accept pickled callables in a ``hierarchy`` given as a description
+        (a dict, e.g. read from JSON): unpickling runs code, so only for a trusted source
     :param stats_window_size: episodes averaged for ``rollout/ep_rew_mean``
     :param tensorboard_log: folder for TensorBoard logs (``None``: no logging)
     :param verbose: 0 silent, 1 training figures, 2 debug
@@ -114,6 +138,7 @@ class CSRL(TabularModelBased):
         parent_learning: bool | str | None = None,
         parent_learning_kwargs: dict[str, Any] | None = None,
         goal_directed: bool = True,
+        allow_callables: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -122,16 +147,13 @@ class CSRL(TabularModelBased):
         learning_rate: float = 0.0,
         _init_setup_model: bool = True,
     ) -> None:
-        # The core's settings (planning ... smdp_m) are checked where they are used, when
-        # _setup_model builds the core (also for a loaded model); epsilon is CSRL's own.
-        if not callable(epsilon) and not (0.0 <= check_finite("epsilon", epsilon) <= 1.0):
-            raise ValueError(f"epsilon must be a probability in [0, 1] or a schedule, got {epsilon!r}")
-        if task_selection == "fixed_order" and task_order is not None and not callable(task_order):
-            task_order = [str(name) for name in task_order]
+        # Every setting is checked by _check_settings when _setup_model runs (for a loaded
+        # model too); the core's own (planning ... smdp_m) where the core uses them.
+        epsilon, task_order = check_epsilon(epsilon), check_task_order(task_order)
         if hierarchy is not None and not isinstance(hierarchy, Hierarchy):
             if not isinstance(hierarchy, Mapping):
                 raise TypeError(f"hierarchy must be a sb3_csrl.Hierarchy (or its to_dict() description), got {type(hierarchy).__name__}")
-            hierarchy = Hierarchy.from_dict(hierarchy, allow_callables=True)  # the caller's own description
+            hierarchy = Hierarchy.from_dict(hierarchy, allow_callables=allow_callables)
         super().__init__(policy, env, m, gamma, stats_window_size, tensorboard_log, verbose, seed, device, learning_rate)
         self._check_env_given(_init_setup_model)
         self.planning = planning
@@ -149,9 +171,11 @@ class CSRL(TabularModelBased):
         self.parent_learning = parent_learning
         self.parent_learning_kwargs = None if parent_learning_kwargs is None else dict(parent_learning_kwargs)
         self.goal_directed = goal_directed
+        fell_back = False
         if self.env is not None:
             hierarchy = hierarchy if hierarchy is not None else find_hierarchy(self.env)
             if hierarchy is None:
+                fell_back = True
                 hierarchy = Hierarchy.flat(self.observation_space, self.action_space, r_max)
                 if self.verbose >= 1:
                     print(
@@ -164,7 +188,7 @@ class CSRL(TabularModelBased):
                 hierarchy = hierarchy.with_dbn(dbn)
             self._check_spaces(hierarchy)
             self.hierarchy_spec = hierarchy.to_dict()
-        self.r_max = resolve_r_max(r_max, hierarchy, type(self).__name__, "Hierarchy")
+        self.r_max = resolve_r_max(r_max, hierarchy, type(self).__name__, "Hierarchy", flat_default=fell_back)
         if _init_setup_model:
             self._setup_model()
 
@@ -181,7 +205,13 @@ class CSRL(TabularModelBased):
 
     # -- SB3 hooks -----------------------------------------------------------------------------------
 
+    def _check_settings(self) -> None:
+        super()._check_settings()
+        self.epsilon = check_epsilon(self.epsilon)
+        self.task_order = check_task_order(self.task_order)
+
     def _setup_model(self) -> None:
+        self._check_settings()
         self.exploration_schedule = self.epsilon if callable(self.epsilon) else ConstantSchedule(float(self.epsilon))
         self.hierarchy = Hierarchy.from_dict(self.hierarchy_spec, allow_callables=self._allow_callables)
         self._check_spaces(self.hierarchy)

@@ -21,7 +21,7 @@ import torch as th
 
 from sb3_csrl.hierarchy import Hierarchy
 from sb3_csrl.common import check_choice, check_finite, check_positive_float, check_positive_int
-from sb3_csrl.model import FactoredModel, NodeModel, optimistic_value
+from sb3_csrl.model import FactoredModel, NodeModel, check_saved, optimistic_value
 from sb3_csrl.parents import ParentLearning
 from sb3_csrl.simulation import PackedRootModel
 from sb3_csrl.smdp import ExecutedTaskSelection, TaskSelection
@@ -286,6 +286,20 @@ class CSRLCore:
             return int(self.rng.choice(node.actions))
         return node.act(state)
 
+    def acting_state(self) -> tuple[Any, ...]:
+        """What :meth:`act` may change besides the running tasks: the generator's state (only
+        where acting draws: epsilon-greedy exploration, random task selection) and the stuck
+        watch's counters. :meth:`restore_acting_state` puts them back after a failed step."""
+        draws = self.exploration == "epsilon_greedy" or self.task_selection == "random"
+        return (self.rng.bit_generator.state if draws else None, self._watch_leaf, self._watch_step, self._watch_changes)
+
+    def restore_acting_state(self, saved: tuple[Any, ...]) -> None:
+        """Undo :meth:`act`'s draws and watch counters (a step that failed records nothing; a
+        threshold raised by :meth:`_watch_progress` stands: the steps before it earned it)."""
+        rng_state, self._watch_leaf, self._watch_step, self._watch_changes = saved
+        if rng_state is not None:
+            self.rng.bit_generator.state = rng_state
+
     def reset_tasks(self) -> None:
         """Forget the running tasks (a new episode starts elsewhere)."""
         self.stack.clear()
@@ -339,6 +353,11 @@ class CSRLCore:
                     self.stack.pop()  # cut off by a time limit: not a completed execution
                     self._runs.pop()
             self._watch_leaf = None
+        elif self.planning != "global":
+            # tasks whose goal the step reached end here, with the transition that reached it
+            # (not on the next act: a step that then fails must leave the executions as they were)
+            while self.stack and self._goal_holds(self.stack[-1], next_state):
+                self._end_task(next_state)
 
     # -- the query path (predict): reads the learner, changes nothing it keeps ------------------
 
@@ -492,6 +511,26 @@ class CSRLCore:
         out["steps"] = th.tensor(self.steps)
         return out
 
+    def _check_state(self, state: dict[str, Any]) -> None:
+        """Refuse a saved state no learner could have made, before any of it is used: what
+        :meth:`state_dict` does not write, non-finite values, a reach outside [0, 1], a
+        threshold below ``m``, a running task that is not one, negative step counts."""
+        known = set(self.state_dict())
+        for key in state:
+            if key not in known and not key.startswith(("model.", "smdp.")):
+                raise ValueError(f"{key}: not part of a {self.hierarchy.root} CSRL state (saved with another hierarchy or algorithm)")
+        for name in self.nodes:
+            for key, low, high in ((f"values.{name}", None, None), (f"reach.{name}", 0.0, 1.0)):
+                if key in state:
+                    check_saved(key, state[key].numpy(), low, high)
+            if f"threshold.{name}" in state:
+                check_saved(f"threshold.{name}", state[f"threshold.{name}"].numpy(), self.model.m, integer=True)
+        check_saved("stack", state["stack"].numpy(), 0, len(self._stack_names()) - 1, integer=True)
+        check_saved("steps", state["steps"].numpy(), 0, integer=True)
+        if "runs.progress" in state:
+            check_saved("runs.progress", state["runs.progress"].numpy())
+            check_saved("runs.start", state["runs.start"].numpy(), 0, integer=True)
+
     def _stack_names(self) -> list[str]:
         return ["root", *[n.name for n in self.hierarchy.nodes]]
 
@@ -501,6 +540,7 @@ class CSRLCore:
         missing = expected - set(state)
         if strict and missing:
             raise ValueError(f"the saved CSRL state lacks {sorted(missing)}: it was saved with another hierarchy")
+        self._check_state(state)
         arrays = {k[len("model.") :]: v.numpy() for k, v in state.items() if k.startswith("model.")}
         self.model.load_state_dict(arrays)
         for name, node in self.nodes.items():

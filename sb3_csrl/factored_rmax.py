@@ -87,6 +87,17 @@ class FactoredRMAX(CSRL):
         )
 
 
+    @classmethod
+    def _check_saved_kind(cls, raw: dict[str, Any], name: str) -> None:
+        """A Factored R-MAX file holds the DBN it learned over (a CSRL file relabelled holds none)."""
+        spec = raw.get("hierarchy_spec")
+        if not isinstance(spec, dict) or not spec.get("dbn"):
+            raise ValueError(
+                f"{name} is labelled {raw.get(cls._algorithm_key())} but holds no DBN: it was not saved by "
+                f"{cls.__name__} (a CSRL model is loaded with CSRL.load)"
+            )
+
+
 class FactoredEpsilonGreedy(FactoredRMAX):
     """Factored epsilon-greedy: the Factored R-MAX model without optimism.
 

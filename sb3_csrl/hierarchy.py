@@ -233,13 +233,35 @@ class Hierarchy(NamedSpaces):
         return np.stack([self._can_start(t, cols, n) for t in tasks], axis=1)
 
     def _can_start(self, task: Task, cols: Mapping[str, np.ndarray], n: int) -> np.ndarray:
-        mask = condition_mask(task.input, cols, n)
-        if task.goal is not None:
-            mask &= ~condition_mask(task.goal, cols, n)
-        children = [c for c in task.children if isinstance(self._by_name[c], Task)]
-        if children and mask.any():
-            mask &= np.logical_or.reduce([self._can_start(self._by_name[c], cols, n) for c in children])
-        return mask
+        """:meth:`can_start` for one task, bottom-up over its child tasks with an explicit
+        stack (no recursion: a chain of tasks of any depth); a task whose own input and goal
+        already exclude every state does not look at its children."""
+        own: dict[str, np.ndarray] = {}
+        done: dict[str, np.ndarray] = {}
+        stack = [task.name]
+        while stack:
+            name = stack[-1]
+            if name in done:  # a child shared by two tasks, pushed twice
+                stack.pop()
+                continue
+            node = self._by_name[name]
+            if name not in own:
+                mask = condition_mask(node.input, cols, n)
+                if node.goal is not None:
+                    mask &= ~condition_mask(node.goal, cols, n)
+                own[name] = mask
+            children = [c for c in node.children if isinstance(self._by_name[c], Task)]
+            if not children or not own[name].any():
+                done[name] = own[name]
+                stack.pop()
+                continue
+            pending = [c for c in children if c not in done]
+            if pending:
+                stack.extend(reversed(pending))  # acyclic (validated), so this ends
+                continue
+            done[name] = own[name] & np.logical_or.reduce([done[c] for c in children])
+            stack.pop()
+        return done[task.name]
 
     def is_composite(self, name: str) -> bool:
         """A task with child tasks: it runs by selecting among them (its own SMDP)."""
@@ -357,21 +379,28 @@ class Hierarchy(NamedSpaces):
             raise HierarchyError(f"dbn: no entry for actions {missing}; give each action its parents (an empty dict: every feature depends on itself)")
 
     def _check_acyclic(self) -> None:
-        state: dict[str, int] = {}  # 1 = on the current path, 2 = done
-
-        def visit(name: str, path: list[str]) -> None:
-            if state.get(name) == 1:
-                cycle = path[path.index(name) :] + [name]
-                raise HierarchyError(f"the hierarchy has a cycle: {' -> '.join(cycle)}")
-            if state.get(name) == 2:
-                return
-            state[name] = 1
-            for c in self._by_name[name].children:
-                visit(c, path + [name])
-            state[name] = 2
-
+        """Refuse a cycle of children, naming it; a depth-first walk with an explicit stack
+        (no recursion: a chain of any depth)."""
+        done: set[str] = set()
         for node in self.nodes:
-            visit(node.name, [])
+            if node.name in done:
+                continue
+            path = [node.name]  # the current path from node.name, each with its children left
+            on_path = {node.name}
+            children = [iter(node.children)]
+            while path:
+                child = next(children[-1], None)
+                if child is None:
+                    on_path.discard(path[-1])
+                    done.add(path.pop())
+                    children.pop()
+                elif child in on_path:
+                    cycle = path[path.index(child) :] + [child]
+                    raise HierarchyError(f"the hierarchy has a cycle: {' -> '.join(cycle)}")
+                elif child not in done:
+                    path.append(child)
+                    on_path.add(child)
+                    children.append(iter(self._by_name[child].children))
 
     def _reachable(self, names: Sequence[str]) -> set[str]:
         seen: set[str] = set()
@@ -400,18 +429,23 @@ class Hierarchy(NamedSpaces):
         self._node_features = {
             n.name: tuple(sorted(self._feature_index[f] for f in set(n.features))) for n in self.nodes
         }
+        # Effective actions, children before parents (an explicit stack, no recursion).
         effective: dict[str, set[int]] = {}
-
-        def eff(name: str) -> set[int]:
-            if name not in effective:
+        for start in self.nodes:
+            stack = [start.name]
+            while stack:
+                name = stack[-1]
+                if name in effective:
+                    stack.pop()
+                    continue
                 node = self._by_name[name]
-                acts = {self._action_index[a] for a in node.actions}
-                for c in node.children:
-                    acts |= eff(c)
-                effective[name] = acts
-            return effective[name]
-
-        self._effective_actions = {n.name: tuple(sorted(eff(n.name))) for n in self.nodes}
+                pending = [c for c in node.children if c not in effective]
+                if pending:
+                    stack.extend(pending)  # acyclic (validated before), so this ends
+                    continue
+                effective[name] = {self._action_index[a] for a in node.actions}.union(*(effective[c] for c in node.children))
+                stack.pop()
+        self._effective_actions = {n.name: tuple(sorted(effective[n.name])) for n in self.nodes}
         for n in self.nodes:
             if not self._effective_actions[n.name]:
                 raise HierarchyError(f"{n.kind} {n.name!r} has no applicable actions (own or its children's)")

@@ -30,7 +30,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -54,6 +54,23 @@ MAX_NODE_STATES = 20_000_000
 DENSE_INDEX_LIMIT = 1 << 22
 """Parent domains up to this size get a dense parent -> row index (4 bytes a value);
 larger ones (a component only the root owns, say) a sorted index of the seen values."""
+
+
+def check_saved(name: str, value: Any, low: float | None = None, high: float | None = None, integer: bool = False) -> np.ndarray:
+    """A saved array as numpy, refused (a ValueError naming it) if it holds a non-finite
+    value, a fraction where counts are whole, or a value outside ``[low, high]``."""
+    array = np.asarray(value)
+    if array.dtype.kind not in "iubf":
+        raise ValueError(f"{name} holds {array.dtype} values, not numbers")
+    if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} holds a value that is not finite (NaN or infinite)")
+    if integer and array.dtype.kind == "f":
+        raise ValueError(f"{name} holds fractions where counts are whole numbers")
+    if array.size and low is not None and array.min() < low:
+        raise ValueError(f"{name} holds {array.min()}, below {low}")
+    if array.size and high is not None and array.max() > high:
+        raise ValueError(f"{name} holds {array.max()}, above {high}")
+    return array
 
 
 class _Rows:
@@ -116,7 +133,21 @@ class _Rows:
             out[name] = getattr(self, name)[1:n].copy()
         return out
 
+    def check_state(self, state: dict[str, np.ndarray]) -> None:
+        """Refuse saved counts no learner could have made (before any is used): parent values
+        outside the domain or repeated, negative or non-integral counts, non-finite values."""
+        keys = check_saved("parents", state["parents"], 0, self.domain - 1, integer=True)
+        if len(np.unique(keys)) != len(keys):
+            raise ValueError("parents: a parent value is listed twice")
+        for name in ("total", *self._counts):
+            if name not in state:
+                raise ValueError(f"{name} is missing")
+            if len(state[name]) != len(keys):
+                raise ValueError(f"{name} has {len(state[name])} rows for {len(keys)} parent values")
+        check_saved("total", state["total"], 0, integer=True)
+
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.check_state(state)
         self.__init__(self.m, self.domain)
         for key in np.asarray(state["parents"], dtype=np.int64).tolist():
             self._row(key)
@@ -191,6 +222,18 @@ class TransitionCounts(_Rows):
             return False  # the published distribution stands (within replan_delta in L1)
         self.probs[row, :used] = new
         return True
+
+    def check_state(self, state: dict[str, np.ndarray]) -> None:
+        """Also: the counts sum to the row's total, and a published distribution is one."""
+        super().check_state(state)
+        counts = check_saved("counts", state["counts"], 0, integer=True)
+        check_saved("values", state["values"], 0, integer=True)
+        if counts.size and not np.array_equal(counts.reshape(len(counts), -1).sum(axis=1), np.asarray(state["total"])):
+            raise ValueError("counts: a row's counts do not sum to its total")
+        probs = check_saved("probs", state["probs"], 0.0, 1.0)
+        sums = probs.reshape(len(probs), -1).sum(axis=1) if probs.size else np.zeros(0)
+        if not np.all((sums == 0.0) | (np.abs(sums - 1.0) <= 1e-6)):
+            raise ValueError("probs: a published distribution does not sum to 1")
 
     def _refresh_all(self) -> None:
         self.known[:] = self.total >= self.m
@@ -284,6 +327,23 @@ class RewardCounts(_Rows):
         self.outcome_prob[row, :used] = ends
         self.outcome_published[row, :used] = True
         return True
+
+    def check_state(self, state: dict[str, np.ndarray]) -> None:
+        """Also: finite rewards, probabilities in [0, 1], outcome counts that add up."""
+        super().check_state(state)
+        for name in ("reward_sum", "mean_reward"):
+            check_saved(name, state[name])
+        check_saved("reward_scale", state["reward_scale"], 0.0)
+        for name in ("done_prob", "outcome_prob"):
+            check_saved(name, state[name], 0.0, 1.0)
+        total = np.asarray(state["total"])
+        if np.any(check_saved("done_sum", state["done_sum"], 0, integer=True) > total):
+            raise ValueError("done_sum: more episode ends than steps in a row")
+        n = check_saved("outcome_n", state["outcome_n"], 0, integer=True)
+        if n.size and not np.array_equal(n.reshape(len(total), -1).sum(axis=1), total):
+            raise ValueError("outcome_n: a row's outcome counts do not sum to its total")
+        if np.any(check_saved("outcome_done", state["outcome_done"], 0, integer=True) > n):
+            raise ValueError("outcome_done: more episode ends than landings on an outcome")
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         learned_termination = self.learned_termination
@@ -522,11 +582,14 @@ class FactoredModel:
             raise ValueError("the saved counts were learned without parent_learning: it cannot be turned on for them")
         self.version += 1
         self.structure_version += 1
-        for (k, a), table in self.transitions.items():
-            prefix = f"transition.{k}.{a}."
-            table.load_state_dict({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
-        for a, table in enumerate(self.rewards):
-            prefix = f"reward.{a}."
+        tables = [(f"transition.{k}.{a}.", table) for (k, a), table in self.transitions.items()]
+        tables += [(f"reward.{a}.", table) for a, table in enumerate(self.rewards)]
+        for prefix, table in tables:  # every table checked before any is restored
+            try:
+                table.check_state({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
+            except (ValueError, KeyError) as e:
+                raise ValueError(f"model.{prefix}{str(e).strip(chr(39))}") from None
+        for prefix, table in tables:
             table.load_state_dict({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
         for (k, a), learner in self.parents.items():
             prefix = f"parents.{k}.{a}."

@@ -76,7 +76,7 @@ from sb3_csrl.common import TabularModelBased, check_positive_float, check_posit
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import HierarchyError
 from sb3_csrl.maxq import MaxQHierarchy
-from sb3_csrl.model import optimistic_value
+from sb3_csrl.model import check_saved, optimistic_value
 from sb3_csrl.wrappers import find_maxq_hierarchy
 
 END = -1
@@ -193,7 +193,23 @@ class PrimitiveModels:
         }
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        """Restore the counts of :meth:`state_dict`."""
+        """Restore the counts of :meth:`state_dict` (checked first: whole, non-negative counts
+        that add up, finite rewards, states inside the model's space)."""
+        keys = check_saved("keys", state["keys"], 0, integer=True)
+        visits = check_saved("visits", state["visits"], 0, integer=True)
+        check_saved("reward_sum", state["reward_sum"])
+        trans_key = check_saved("trans_key", state["trans_key"], 0, integer=True)
+        check_saved("trans_next", state["trans_next"], END, integer=True)  # END: the episode ended
+        counts = check_saved("trans_count", state["trans_count"], 1, integer=True)
+        if len(visits) != len(keys) or len(state["reward_sum"]) != len(keys) or len(np.unique(keys)) != len(keys):
+            raise ValueError("keys, visits and reward_sum must list each state-action pair once, in the same order")
+        summed = dict.fromkeys(keys.tolist(), 0)
+        for k, c in zip(trans_key.tolist(), counts.tolist()):
+            if k not in summed:
+                raise ValueError(f"trans_key: pair {k} has transitions but no visits")
+            summed[k] += c
+        if any(summed[k] != v for k, v in zip(keys.tolist(), visits.tolist())):
+            raise ValueError("trans_count: a pair's transition counts do not sum to its visits")
         self.visits = dict(zip(state["keys"].tolist(), state["visits"].tolist()))
         self.reward_sum = dict(zip(state["keys"].tolist(), state["reward_sum"].tolist()))
         self.next_counts = {k: {} for k in self.visits}
@@ -321,6 +337,14 @@ class RMAXQCore:
                 raise ValueError(f"state {values} lies outside the features' ranges {self._nvec_list}")
             s = s * n + int(v)
         return s
+
+    def acting_state(self) -> None:
+        """Nothing :meth:`act` changes needs undoing after a failed step (it draws nothing; its
+        solves are caches of the counts)."""
+        return None
+
+    def restore_acting_state(self, saved: None) -> None:
+        """See :meth:`acting_state`."""
 
     def act(self, state: Sequence[int]) -> int:
         """The hierarchically greedy primitive action in ``state``: from the root, descend greedy children."""
@@ -755,8 +779,11 @@ class RMAXQCore:
                     f"the saved R-MAXQ state lacks the counts {prefix}{sorted(missing)}: it was saved with "
                     f"{'another' if self.state_abstraction else 'no'} state abstraction or another MAXQ hierarchy"
                 )
-            models.load_state_dict(arrays)
-        self.steps = int(state["steps"])
+            try:
+                models.load_state_dict(arrays)
+            except ValueError as e:
+                raise ValueError(f"{prefix}{e}") from None
+        self.steps = int(check_saved("steps", state["steps"].numpy(), 0, integer=True))
         for task in self.order:
             self.value[task].clear(), self.choice[task].clear(), self.exits[task].clear()
             self.block_of[task].clear(), self.warm[task].clear()
@@ -787,6 +814,8 @@ class RMAXQ(TabularModelBased):
         paper's R-MAXQ (Dietterich's abstraction); ``False``: every model over full states
     :param tol: value-iteration tolerance before the exact policy-iteration steps
     :param max_sweeps: value-iteration sweeps at most per envelope before policy iteration
+    :param allow_callables: accept pickled callables in a ``maxq_hierarchy`` given as a
+        description (a dict): unpickling runs code, so only for a trusted source
     :param stats_window_size: episodes averaged for ``rollout/ep_rew_mean``
     :param tensorboard_log: folder for TensorBoard logs (``None``: no logging)
     :param verbose: 0 silent, 1 training figures, 2 debug
@@ -812,6 +841,7 @@ class RMAXQ(TabularModelBased):
         state_abstraction: bool = True,
         tol: float = 1e-6,
         max_sweeps: int = 100,
+        allow_callables: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -827,7 +857,7 @@ class RMAXQ(TabularModelBased):
         self.max_sweeps = int(max_sweeps)
         self.state_abstraction = bool(state_abstraction)
         if isinstance(maxq_hierarchy, dict):
-            maxq_hierarchy = MaxQHierarchy.from_dict(maxq_hierarchy, allow_callables=True)  # the caller's own description
+            maxq_hierarchy = MaxQHierarchy.from_dict(maxq_hierarchy, allow_callables=allow_callables)
         if maxq_hierarchy is not None and not isinstance(maxq_hierarchy, MaxQHierarchy):
             raise TypeError(f"maxq_hierarchy must be a sb3_csrl.MaxQHierarchy, got {type(maxq_hierarchy).__name__}")
         if self.env is not None:
@@ -854,7 +884,13 @@ class RMAXQ(TabularModelBased):
 
     # -- SB3 hooks -----------------------------------------------------------------------------------
 
+    def _check_settings(self) -> None:
+        super()._check_settings()
+        self.tol = check_positive_float("tol (the value-iteration tolerance)", self.tol)
+        self.max_sweeps = check_positive_int("max_sweeps", self.max_sweeps, minimum=0)
+
     def _setup_model(self) -> None:
+        self._check_settings()
         self.maxq_hierarchy = MaxQHierarchy.from_dict(self.maxq_spec, allow_callables=self._allow_callables)
         self._check_spaces(self.maxq_hierarchy)
         self.set_random_seed(self._env_seed())

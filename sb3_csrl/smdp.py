@@ -29,7 +29,7 @@ import numpy as np
 
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, Task, condition_mask
-from sb3_csrl.model import FactoredModel, NodeModel
+from sb3_csrl.model import FactoredModel, NodeModel, check_saved
 from sb3_csrl.planning import goal_slacks
 from sb3_csrl.simulation import PackedRootModel, TaskOutcome, simulate_task
 
@@ -800,7 +800,12 @@ class ExecutedTaskSelection(TaskSelection):
         }
 
     def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
-        """Restore the executions of :meth:`state_arrays`."""
+        """Restore the executions of :meth:`state_arrays` (checked first: whole durations and
+        counts, finite returns, children of this parent)."""
+        for key in ("duration", "executions"):
+            check_saved(f"smdp.{self.parent}.{key}", arrays[key], 0, integer=True)
+        check_saved(f"smdp.{self.parent}.ret", arrays["ret"])
+        check_saved(f"smdp.{self.parent}.child", arrays["child"], 0, len(self.names) - 1, integer=True)
         self._records.clear()
         self._executed.clear()
         for start, i, end, dur, ret, ended in zip(

@@ -33,7 +33,8 @@ class HierarchyWrapper(gym.ObservationWrapper):
     the same observations.
 
     :param env: the environment to wrap
-    :param hierarchy: its task hierarchy; features in observation order
+    :param hierarchy: its task hierarchy; features in observation order (``None``: the one
+        the env already carries, as every bundled env does: ``HierarchyWrapper(PickupPlaceEnv())``)
     :param decoder: for a ``Discrete`` observation: ``obs -> sequence of feature values``
     :param dbn: optionally the environment's true DBN (action -> {feature -> parents}), for
         the Factored R-MAX baselines; stored in ``env.metadata["csrl_dbn"]``
@@ -42,10 +43,16 @@ class HierarchyWrapper(gym.ObservationWrapper):
     """
 
     def __init__(
-        self, env: gym.Env, hierarchy: Hierarchy, decoder: Callable[[int], Any] | None = None, dbn: Any = None,
+        self, env: gym.Env, hierarchy: Hierarchy | None = None, decoder: Callable[[int], Any] | None = None, dbn: Any = None,
         maxq_hierarchy: Any = None,
     ):
         super().__init__(env)
+        if hierarchy is None:
+            hierarchy = find_hierarchy(env)
+            if hierarchy is None:
+                raise HierarchyError(
+                    f"{env} carries no hierarchy (env.metadata[{METADATA_KEY!r}]): pass HierarchyWrapper(env, Hierarchy(...))"
+                )
         if not isinstance(hierarchy, Hierarchy):
             raise TypeError(f"hierarchy must be a sb3_csrl.Hierarchy, got {type(hierarchy).__name__}")
         self.hierarchy = hierarchy
@@ -68,11 +75,7 @@ class HierarchyWrapper(gym.ObservationWrapper):
             )
         hierarchy.check_observation_space(self.observation_space)
         hierarchy.check_action_space(env.action_space)
-        self.metadata = {**env.metadata, METADATA_KEY: hierarchy}
-        if dbn is not None:
-            self.metadata[DBN_METADATA_KEY] = hierarchy.with_dbn(dbn).dbn  # validated against the hierarchy
-        if maxq_hierarchy is not None:
-            self.metadata[MAXQ_METADATA_KEY] = maxq_hierarchy
+        self.metadata = {**env.metadata, **carried_metadata(hierarchy, dbn=dbn, maxq_hierarchy=maxq_hierarchy)}
 
     def observation(self, observation: Any) -> Any:
         """The feature vector of an observation (decoded, and checked to have one value per feature)."""
@@ -87,9 +90,31 @@ class HierarchyWrapper(gym.ObservationWrapper):
         return features
 
 
+def carried_metadata(hierarchy: Hierarchy, dbn: Any = None, maxq_hierarchy: Any = None) -> dict[str, Any]:
+    """The ``env.metadata`` entries of an env that carries ``hierarchy`` and, optionally, its
+    true DBN (validated against the hierarchy) and its MAXQ hierarchy (or a function
+    returning it): what :class:`HierarchyWrapper` adds, and what every bundled env sets on
+    itself, so that ``CSRL(PickupPlaceEnv())`` finds its hierarchy as ``CSRL("CSRL/PickupPlace-v0")`` does."""
+    if not isinstance(hierarchy, Hierarchy):
+        raise TypeError(f"hierarchy must be a sb3_csrl.Hierarchy, got {type(hierarchy).__name__}")
+    entries: dict[str, Any] = {METADATA_KEY: hierarchy}
+    if dbn is not None:
+        entries[DBN_METADATA_KEY] = hierarchy.with_dbn(dbn).dbn  # validated against the hierarchy
+    if maxq_hierarchy is not None:
+        entries[MAXQ_METADATA_KEY] = maxq_hierarchy
+    return entries
+
+
 def _find_metadata(env: Any, key: str) -> Any:
+    """``env.metadata[key]``: of the env, else of ``env.unwrapped`` (under a wrapper that
+    replaced the metadata but not the spaces: what the inner env carries describes those
+    spaces only), else of a VecEnv's first env; ``None`` when none has it."""
     metadata = getattr(env, "metadata", None) or {}
     value = metadata.get(key)
+    if value is None and isinstance(env, gym.Env) and env.unwrapped is not env:
+        inner = env.unwrapped
+        if inner.observation_space == env.observation_space and inner.action_space == env.action_space:
+            value = (getattr(inner, "metadata", None) or {}).get(key)
     if value is None and hasattr(env, "get_attr"):  # a VecEnv whose metadata was not forwarded
         try:
             value = (env.get_attr("metadata", [0])[0] or {}).get(key)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 import signal
 import stat
 import subprocess
@@ -69,10 +70,17 @@ def test_an_out_of_range_observation_is_refused_before_anything_is_counted(tmp_p
     assert model.num_timesteps == reference.num_timesteps
     for m in (model, reference):
         m.core.flush()  # the failed step's act() planned what was pending: compare planned models
-    assert_same_state(learned_state(model), learned_state(reference))  # exactly as after the last good step
+    # exactly as after the last good step, but for the running tasks: the episode was abandoned
+    assert_same_state(without_tasks(learned_state(model)), without_tasks(learned_state(reference)))
+    assert model.core.stack == [] and model._last_obs is None
     model.save(tmp_path / "kept.zip")  # still saveable ...
     model.learn(500, reset_num_timesteps=False)  # ... and able to continue (a new episode)
     assert model.predict(np.array([0, 0, 0, 1]), deterministic=True)[0] in range(6)
+
+
+def without_tasks(state: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A learner's state without its running tasks (what an abandoned episode resets)."""
+    return {k: v for k, v in state.items() if k != "stack" and not k.startswith("runs.")}
 
 
 def test_a_decoder_of_the_wrong_length_later_on_is_named():
@@ -136,7 +144,7 @@ def test_safe_load_unpickles_nothing(tmp_path, cls):
     assert model.num_timesteps == 300
     model.learn(200, reset_num_timesteps=False)
     assert not marker.exists()
-    cls.load(path)  # plain load unpickles SB3's entries, as documented
+    cls.load(path, safe=False)  # safe=False unpickles SB3's entries, as documented
     assert marker.exists()
 
 
@@ -175,7 +183,7 @@ def test_a_setting_saved_pickled_needs_to_be_given_to_a_safe_load(tmp_path):
     from stable_baselines3.common.utils import LinearSchedule
 
     FactoredEpsilonGreedy(ENV_ID, epsilon=LinearSchedule(1.0, 0.1, 0.5), seed=0).save(tmp_path / "m.zip")
-    with pytest.raises(ValueError, match=r"the file holds \['epsilon'\] pickled; load\(safe=True\) unpickles nothing: pass epsilon=\.\.\."):
+    with pytest.raises(ValueError, match=r"the file holds \['epsilon'\] pickled; load unpickles nothing \(safe=True, the default\): pass epsilon=\.\.\."):
         FactoredEpsilonGreedy.load(tmp_path / "m.zip", safe=True)
     model = FactoredEpsilonGreedy.load(tmp_path / "m.zip", safe=True, epsilon=0.2)
     assert model.epsilon == 0.2
@@ -405,3 +413,285 @@ def test_a_checkpoint_of_a_killed_run_resumes_as_documented(tmp_path, cls):
     for model in resumed:
         model.learn(1500, reset_num_timesteps=False)
     assert_same_state(learned_state(resumed[0]), learned_state(resumed[1]))
+
+
+# -- round two: safe by default, every setting checked, faults inside env.step cost nothing ------
+
+
+def rewrite(path, data=None, core=None):
+    """Edit a saved zip in place: ``data(dict)`` changes its JSON, ``core(state)`` its counts."""
+    import io
+
+    import torch as th
+
+    with zipfile.ZipFile(path) as archive:
+        files = {name: archive.read(name) for name in archive.namelist()}
+    if data is not None:
+        content = json.loads(files["data"])
+        data(content)
+        files["data"] = json.dumps(content).encode()
+    if core is not None:
+        state = th.load(io.BytesIO(files["core.pth"]), weights_only=True)
+        core(state)
+        buffer = io.BytesIO()
+        th.save(state, buffer)
+        files["core.pth"] = buffer.getvalue()
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, content in files.items():
+            archive.writestr(name, content)
+
+
+@pytest.mark.parametrize("cls", [CSRL, FactoredRMAX, FactoredEpsilonGreedy, RMAXQ])
+def test_a_plain_load_unpickles_nothing_and_names_safe_false(tmp_path, cls):
+    path, marker = poisoned(tmp_path, cls)
+    model = cls.load(path, env=gym.make(ENV_ID))  # no safe=: safe
+    assert not marker.exists() and model.num_timesteps == 300
+    from stable_baselines3.common.utils import LinearSchedule
+
+    if cls is FactoredEpsilonGreedy:
+        cls(ENV_ID, epsilon=LinearSchedule(1.0, 0.1, 0.5)).save(tmp_path / "schedule.zip")
+        with pytest.raises(ValueError, match=r"pickled.*or load with safe=False if you trust the file"):
+            cls.load(tmp_path / "schedule.zip")
+
+
+def test_the_env_a_file_names_is_never_imported(tmp_path, monkeypatch):
+    (tmp_path / "evil_mod.py").write_text(f"open({str(tmp_path / 'ran-code')!r}, 'w')\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    CSRL(ENV_ID, seed=0).save(tmp_path / "m.zip")
+    rewrite(tmp_path / "m.zip", data=lambda d: d.update(env="evil_mod:X-v0"))
+    model = CSRL.load(tmp_path / "m.zip")
+    assert model.env is None and not (tmp_path / "ran-code").exists()
+    with pytest.raises(ValueError, match=r"names the environment 'evil_mod:X-v0'.*without a module prefix"):
+        CSRL.load(tmp_path / "m.zip", env_from_file=True)
+    assert not (tmp_path / "ran-code").exists()
+    rewrite(tmp_path / "m.zip", data=lambda d: d.update(env=ENV_ID))
+    assert CSRL.load(tmp_path / "m.zip", env_from_file=True).env is not None  # a registered id, when asked
+
+
+@pytest.mark.parametrize("cls", [CSRL, RMAXQ])
+def test_a_constructor_refuses_a_callable_in_a_hierarchy_description(tmp_path, cls):
+    marker = tmp_path / "ran-code"
+    pickled = {"__callable__": base64.b64encode(cloudpickle.dumps(Marker(str(marker)))).decode()}
+    if cls is CSRL:
+        spec, key = gym.make(ENV_ID).metadata["csrl_hierarchy"].to_dict(), "hierarchy"
+        spec["nodes"][0]["goal"] = pickled
+    else:
+        spec, key = gym.make(ENV_ID).metadata["csrl_maxq_hierarchy"]().to_dict(), "maxq_hierarchy"
+        spec["tasks"][1]["terminal"] = pickled
+    description = json.loads(json.dumps(spec))  # as read from an untrusted JSON file
+    with pytest.raises(HierarchyError, match="pickled callable.*allow_callables=True"):
+        cls(ENV_ID, **{key: description})
+    assert not marker.exists()
+    with pytest.raises(Exception):  # noqa: B017 - allowed: the pickle runs (and opening a file is no condition)
+        cls(ENV_ID, allow_callables=True, **{key: description})
+    assert marker.exists()
+
+
+BAD_SETTINGS = [
+    ("gamma", -1, "gamma"), ("gamma", 1.0, "gamma"), ("gamma", 1.5, "gamma"), ("gamma", 0, "gamma"),
+    ("m", 0, "m "), ("m", -2, "m "), ("r_max", float("nan"), "r_max"), ("epsilon", 7, "epsilon"),
+    ("seed", "abc", "seed"), ("verbose", "loud", "verbose"), ("task_order", "get", "task_order"),
+]
+
+
+@pytest.mark.parametrize(("key", "value", "named"), BAD_SETTINGS)
+def test_a_bad_setting_is_refused_wherever_it_comes_from(tmp_path, key, value, named):
+    with pytest.raises(ValueError, match=named):
+        CSRL(ENV_ID, **{key: value})
+    CSRL(ENV_ID, seed=0).learn(200).save(tmp_path / "m.zip")
+    with pytest.raises(ValueError, match=rf"m\.zip: .*{named}.*\(from the load\(\) keywords\)"):
+        CSRL.load(tmp_path / "m.zip", **{key: value})
+    rewrite(tmp_path / "m.zip", data=lambda d: d.update({key: value if not isinstance(value, float) or np.isfinite(value) else "NaN"}))
+    if key == "r_max":  # JSON has no NaN: a file can hold a string there
+        pass
+    started = time.monotonic()
+    with pytest.raises(ValueError, match=rf"m\.zip: .*{named}.*\(from the file's data\)"):
+        CSRL.load(tmp_path / "m.zip")
+    assert time.monotonic() - started < 30  # gamma=-1 used to hang the load
+
+
+def test_rmaxq_checks_its_settings_from_a_file(tmp_path):
+    RMAXQ(ENV_ID, seed=0).save(tmp_path / "m.zip")
+    rewrite(tmp_path / "m.zip", data=lambda d: d.update(gamma=1.5))
+    with pytest.raises(ValueError, match=r"m\.zip: gamma .* must lie in \(0, 1\)"):
+        RMAXQ.load(tmp_path / "m.zip")
+
+
+CORRUPT_COUNTS = [
+    ("negative counts", lambda s, k: s[k].neg_(), "below 0"),
+    ("a huge total", lambda s, k: s[k.replace(".counts", ".total")].add_(10**12), "do not sum to its total"),
+    ("NaN probabilities", lambda s, k: s[k.replace(".counts", ".probs")].fill_(float("nan")), "not finite"),
+]
+
+
+@pytest.mark.parametrize(("what", "corrupt", "match"), CORRUPT_COUNTS, ids=[c[0] for c in CORRUPT_COUNTS])
+def test_counts_no_learner_could_make_are_refused(tmp_path, what, corrupt, match):
+    CSRL(ENV_ID, seed=0).learn(500).save(tmp_path / "m.zip")
+
+    def change(state):
+        key = next(k for k, v in state.items() if k.endswith(".counts") and v.numel() and v.sum() > 0)
+        corrupt(state, key)
+
+    rewrite(tmp_path / "m.zip", core=change)
+    with pytest.raises(ValueError, match=rf"m\.zip: core\.pth: model\.transition\.\S+ .*{match}"):
+        CSRL.load(tmp_path / "m.zip")
+
+
+def test_rmaxq_counts_no_learner_could_make_are_refused(tmp_path):
+    RMAXQ(ENV_ID, seed=0).learn(300).save(tmp_path / "m.zip")
+    rewrite(tmp_path / "m.zip", core=lambda s: next(v for k, v in s.items() if k.endswith(".visits") and v.numel()).add_(5))
+    with pytest.raises(ValueError, match=r"core\.pth: .*do not sum to its visits"):
+        RMAXQ.load(tmp_path / "m.zip")
+
+
+def test_malformed_members_and_relabelled_files_are_named(tmp_path):
+    CSRL(ENV_ID, seed=0).learn(300).save(tmp_path / "m.zip")
+    rewrite(tmp_path / "m.zip", core=lambda s: s.update(bogus=s["steps"]))
+    with pytest.raises(ValueError, match=r"core\.pth: bogus: not part of"):
+        CSRL.load(tmp_path / "m.zip")
+    CSRL(ENV_ID, seed=0).save(tmp_path / "r.zip")
+    rewrite(tmp_path / "r.zip", data=lambda d: d.update(csrl_algorithm="FactoredRMAX"))
+    with pytest.raises(ValueError, match="labelled FactoredRMAX but holds no DBN"):
+        FactoredRMAX.load(tmp_path / "r.zip")
+    rewrite(tmp_path / "r.zip", data=lambda d: d.update(csrl_algorithm="CSRL", csrl_format_version="4"))
+    with pytest.raises(ValueError, match="must be an integer format version"):
+        CSRL.load(tmp_path / "r.zip")
+
+
+def test_a_file_loaded_with_another_env_names_the_mismatch(tmp_path):
+    CSRL(ENV_ID, seed=0).save(tmp_path / "m.zip")
+    with pytest.raises(ValueError, match=r"features \{'robot': 100.*the environment observes Discrete\(16\)"):
+        CSRL.load(tmp_path / "m.zip", env=gym.make("FrozenLake-v1"))
+
+
+def test_a_file_s_tensorboard_folder_is_not_used_unless_given(tmp_path):
+    CSRL(ENV_ID, seed=0).save(tmp_path / "m.zip")
+    rewrite(tmp_path / "m.zip", data=lambda d: d.update(tensorboard_log=str(tmp_path / "chosen-by-the-file")))
+    model = CSRL.load(tmp_path / "m.zip", env=gym.make(ENV_ID))
+    model.learn(100)
+    assert model.tensorboard_log is None and not (tmp_path / "chosen-by-the-file").exists()
+    assert CSRL.load(tmp_path / "m.zip", tensorboard_log=str(tmp_path / "tb")).tensorboard_log == str(tmp_path / "tb")
+
+
+class Fault(gym.Wrapper):
+    """Raise (or send SIGINT) at step ``at`` of the env's life, ``where``: before the inner
+    step, after it (the env moved), or as the observation is returned."""
+
+    def __init__(self, env, at, where, how):
+        super().__init__(env)
+        self.at, self.where, self.how, self.steps = at, where, how, 0
+
+    def _fault(self):
+        if self.how == "sigint":
+            os.kill(os.getpid(), signal.SIGINT)
+        else:
+            raise RuntimeError("the simulator crashed")
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps == self.at and self.where == "before":
+            self._fault()
+        out = self.env.step(action)
+        if self.steps == self.at and self.where == "after":
+            self._fault()
+        return out
+
+
+FAULT_CLASSES = [CSRL, FactoredRMAX, FactoredEpsilonGreedy, RMAXQ]
+
+
+@pytest.mark.parametrize("cls", FAULT_CLASSES)
+@pytest.mark.parametrize("where", ["before", "after"])
+@pytest.mark.parametrize("how", ["exception", "sigint"])
+def test_a_fault_inside_env_step_costs_nothing(cls, where, how):
+    """The faulted run, continued, equals a run that never saw the fault and started a new
+    episode at the same step (what the next learn does after a fault)."""
+    at, more = 120, 300
+    faulted = cls(Fault(gym.make(ENV_ID), at, where, how), seed=3)
+    with pytest.raises(KeyboardInterrupt if how == "sigint" else RuntimeError):
+        faulted.learn(1_000)
+    assert faulted.num_timesteps == at - 1 and faulted._last_obs is None
+    clean = cls(ENV_ID, seed=3).learn(at - 1)
+    if hasattr(clean.core, "flush"):  # the failed step's act() planned what was pending: compare planned models
+        faulted.core.flush(), clean.core.flush()
+    assert_same_state(without_tasks(learned_state(faulted)), without_tasks(learned_state(clean)))
+    assert faulted.rng.bit_generator.state == clean.rng.bit_generator.state
+    clean.set_env(clean.get_env())  # the clean run, too, starts a new episode here
+    faulted.learn(more, reset_num_timesteps=False)
+    clean.learn(more, reset_num_timesteps=False)
+    assert_same_state(learned_state(faulted), learned_state(clean))
+    assert faulted.rng.bit_generator.state == clean.rng.bit_generator.state
+
+
+def test_ctrl_c_between_monitor_step_and_its_reset_does_not_break_the_next_learn(monkeypatch):
+    from stable_baselines3.common.monitor import Monitor
+
+    model = CSRL(ENV_ID, seed=0)
+    reset = Monitor.reset
+    calls = {"n": 0}
+
+    def interrupted_reset(self, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the first reset after an episode ended inside DummyVecEnv.step_wait
+            raise KeyboardInterrupt
+        return reset(self, **kwargs)
+
+    monkeypatch.setattr(Monitor, "reset", interrupted_reset)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(20_000)
+    steps = model.num_timesteps
+    model.learn(500, reset_num_timesteps=False)  # used to fail: "Tried to step environment that needs reset"
+    assert model.num_timesteps == steps + 500
+
+
+class Fractional(gym.ObservationWrapper):
+    def __init__(self, env, at, value):
+        super().__init__(env)
+        self.at, self.value, self.n = at, value, 0
+
+    def observation(self, observation):
+        self.n += 1
+        observation = np.asarray(observation, dtype=np.float64)
+        if self.n == self.at:
+            observation[0] = self.value
+        return observation
+
+
+@pytest.mark.parametrize("value", [2.5, -0.7, float("nan"), float("inf")])
+def test_a_fractional_or_nan_observation_is_refused_before_the_cast(value):
+    model = CSRL(Fractional(gym.make(ENV_ID), 50, value), seed=0)
+    with pytest.raises(ValueError, match=rf"value {re.escape(repr(value))} at index 0 is not a whole finite number.*nothing of this step was learned"):
+        model.learn(1_000)
+    assert model.num_timesteps == 48 and model.core.steps == 48
+
+
+def test_a_crashed_save_leaves_no_temporary_file(tmp_path):
+    model = CSRL(ENV_ID, seed=0)
+    stale = tmp_path / ".m.zip.saving-999999-abc.zip"  # from a process long gone (kill -9 mid-save)
+    stale.write_bytes(b"partial")
+    other = tmp_path / ".other.zip.saving-999999-abc.zip"
+    other.write_bytes(b"another path's")
+    model.save(tmp_path / "m.zip")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.zip.saving-999999-abc.zip", "m.zip"]
+
+
+def test_a_save_is_flushed_and_follows_symlinks_keeping_mode_and_owner(tmp_path, monkeypatch):
+    model = CSRL(ENV_ID, seed=0)
+    target = tmp_path / "store" / "model.zip"
+    target.parent.mkdir()
+    model.save(target)
+    os.chmod(target, 0o640)
+    if os.getuid() == 0:
+        os.chown(target, 1234, 1234)
+    link = tmp_path / "current.zip"
+    link.symlink_to(target)
+    synced = []
+    fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(stat.S_ISDIR(os.fstat(fd).st_mode)), fsync(fd))[1])
+    model.learn(200).save(link)
+    assert link.is_symlink() and synced == [False, True]  # the file, then its folder
+    assert CSRL.load(link).num_timesteps == 200  # the target holds the new model
+    assert stat.S_IMODE(os.stat(target).st_mode) == 0o640
+    if os.getuid() == 0:
+        assert (os.stat(target).st_uid, os.stat(target).st_gid) == (1234, 1234)

@@ -6,16 +6,20 @@ Usage: ``csrl-benchmark --suite fig6 [--seeds N] [--episodes E] [--steps S] [--w
 Under ``--out`` (default ``benchmark-results/``): ``<suite>_episodes.csv`` (one row per episode of every
 run: suite, algorithm, env, seed, episode, return, length, cumulative env steps, wall time),
 ``<suite>_runs.csv`` (one row per run), ``<suite>_summary.md``, the suite's PNGs, TensorBoard logs under
-``tb/`` and every run's stored result under ``runs/`` (a restart skips the runs found there; a
-run that raised is reported from ``errors/`` and the others go on). The command also prints
+``tb/`` and every run's stored result under ``runs/`` (a restart skips the runs found there with
+the same settings, and runs again those whose settings, ``--episodes`` or ``--steps`` among
+them, changed; a run that raised or whose worker process died is reported from ``errors/``
+and the others go on). The command also prints
 the suite's table, as the former ``csrl-benchmark`` and ``csrl-benchmark-hierarchical`` did.
 Runs go to ``--workers`` local processes, or to Ray with ``--ray-address`` (``auto``, an
-address, or ``local`` to start a local instance; ``pip install 'sb3-csrl[ray]'``).
+address, or ``local`` to start a local instance; ``pip install 'sb3-csrl[ray]'``). The tables
+and figures need ``pip install 'sb3-csrl[benchmark]'``; a missing package is named before any run.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -23,7 +27,24 @@ import sys
 
 from sb3_csrl.benchmark.grid import load_results, run_grid
 from sb3_csrl.benchmark.report import EnvInfo, episode_table, run_table, summary_markdown
-from sb3_csrl.benchmark.suites import SUITES, figures
+from sb3_csrl.benchmark.suites import SUITES, figures, optional_modules
+
+EXTRAS = {"pandas": ("pandas", "benchmark"), "rliable": ("rliable", "benchmark"), "arch": ("arch", "benchmark"),
+          "matplotlib": ("matplotlib", "benchmark"), "yaml": ("pyyaml", "benchmark"), "ray": ("ray", "ray")}
+"""Optional module -> (its pip package, the extra of pyproject.toml that installs it)."""
+
+
+def missing_packages(modules: list[str]) -> list[str]:
+    """The modules of ``modules`` that cannot be imported (looked up, not imported)."""
+    missing = []
+    for module in modules:
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except ValueError:  # in sys.modules without a spec: imported, so there
+            found = True
+        if not found:
+            missing.append(module)
+    return missing
 
 
 def env_infos(suite, out: str) -> dict[str, EnvInfo]:
@@ -63,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [e for e in envs if e not in labels]
     if unknown:
         parser.error(f"suite {suite.name} has no env {unknown}; its envs: {labels}")
+    missing = missing_packages(optional_modules(suite, algorithms) + (["ray"] if args.ray_address is not None else []))
+    if missing:  # before any run: the tables and figures come after the last one
+        extras = ",".join(sorted({EXTRAS[m][1] for m in missing}))
+        parser.error(f"suite {suite.name} needs {', '.join(EXTRAS[m][0] for m in missing)}, not installed: "
+                     f"pip install 'sb3-csrl[{extras}]' (from a checkout: pip install -e '.[{extras}]')")
     infos = env_infos(suite, args.out)
     specs = suite.specs(args.seeds or suite.seeds, args.episodes, args.steps, algorithms, envs)
     print(f"{suite.name}: {len(specs)} runs ({', '.join(algorithms)} on {', '.join(envs)}), output in {args.out}",

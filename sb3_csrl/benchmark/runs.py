@@ -9,7 +9,9 @@ run's ``check`` measures on the trained model.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import json
 import os
 import resource
 import time
@@ -19,6 +21,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+
+RECORD_FORMAT = 1
+"""The version of what :func:`execute` records for a spec: bump it when a change to the code
+changes the results of the same spec (a check measured differently, a new field), so that
+results stored before are run again, not reused."""
 
 
 @dataclass
@@ -69,8 +77,17 @@ class RunSpec:
 
     @property
     def key(self) -> str:
-        """Where the run's result is kept: ``suite/algorithm/env/seed<k>``."""
+        """The run's name: ``suite/algorithm/env/seed<k>`` (its error report is kept under it)."""
         return f"{self.suite}/{self.algorithm}/{self.env}/seed{self.seed}"
+
+    @property
+    def digest(self) -> str:
+        """A short hash of every field that changes the run's result, and of :data:`RECORD_FORMAT`:
+        a stored result is reused only by a spec with the same digest. ``optimal`` is left out:
+        it follows from the env (hashed) and, as a float, may differ in its last digit between machines."""
+        fields = {k: v for k, v in asdict(self).items() if k != "optimal"}
+        text = json.dumps({"format": RECORD_FORMAT, **fields}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
 def resolve(path: str) -> Any:
@@ -216,6 +233,7 @@ def execute(spec: RunSpec, out: str | None = None) -> dict[str, Any]:
             recorder.pause += check.check_time
     record: dict[str, Any] = {
         "spec": asdict(spec),
+        "digest": spec.digest,
         "episodes": {"return": recorder.returns, "length": recorder.lengths, "steps": recorder.steps, "wall": recorder.walls},
         "steps": int(model.num_timesteps),
         "wall": time.perf_counter() - recorder.start - recorder.pause,

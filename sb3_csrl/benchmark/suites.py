@@ -428,6 +428,22 @@ SUITES: dict[str, Suite] = {
 }
 
 
+FIGURES = ("fig6", "fig7", "fig8", "deep")
+"""The suites :func:`figures` draws PNGs for."""
+
+
+def optional_modules(suite: Suite, algorithms: list[str]) -> list[str]:
+    """The modules of optional extras that ``suite`` with these rows imports: pandas and rliable
+    (with arch) for its tables and summary, matplotlib for its figures, pyyaml for DQN's and
+    PPO's rl-zoo settings (what ``csrl-benchmark`` checks before the first run)."""
+    modules = ["pandas", "rliable", "arch"]
+    if suite.name in FIGURES:
+        modules.append("matplotlib")
+    if any(suite.algorithms[a].cls in ("DQN", "PPO") for a in algorithms):
+        modules.append("yaml")
+    return modules
+
+
 def figures(suite: Suite, episodes, runs, envs: dict[str, EnvInfo], out: str) -> list[str]:
     """The suite's PNGs under ``out`` (episodic suites: reward per episode and accumulated
     reward as the paper's figures; ``deep``: return against environment steps and the
@@ -443,7 +459,7 @@ def figures(suite: Suite, episodes, runs, envs: dict[str, EnvInfo], out: str) ->
         if suite.name == "deep":
             budget = int(runs[runs["env"] == env.label]["steps"].max())
             report.plot_steps(rows, envs[env.label], path, f"{env.label}: CSRL, DQN and PPO", budget)
-        elif suite.name in ("fig6", "fig7", "fig8"):
+        elif suite.name in FIGURES:
             report.plot_episodes(rows, envs[env.label], path, f"{suite.name}, {env.label}", bin_size={"fig6": 10, "fig7": 5, "fig8": 2}[suite.name])
         else:
             continue
