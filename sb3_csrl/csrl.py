@@ -62,10 +62,13 @@ class CSRL(TabularModelBased):
     :param r_max: largest one-step reward (default: the hierarchy's ``r_max``)
     :param planning: ``"hierarchical"`` (a model per root task, Theorem 1) or ``"global"``
         (one model over all components: the paper's improved Factored R-MAX)
-    :param task_selection: ``"simulation"``: the task-selection SMDP of Algorithms 2 and 3
-        (a unique applicable task is taken directly); ``"random"``: uniform among the
-        applicable tasks; ``"input_sets"``: the one task whose input set holds (overlapping
-        input sets are refused)
+    :param task_selection: how a parent selects its next task (:data:`sb3_csrl.smdp.SELECTION_MODES`):
+        ``"simulation"``: the task-selection SMDP of Algorithms 2 and 3, its parameters
+        simulated on the learned task models (a unique applicable task is taken directly);
+        ``"smdp_rmax"``: that SMDP learned from real task executions (SMDP-RMAX);
+        ``"random"``: uniform among the applicable tasks; ``"fixed_order"``: the first
+        applicable task in ``task_order``; ``"input_sets"``: the one task whose input set
+        holds (overlapping input sets are refused)
     :param num_sim: rollouts per simulated task (NUM_SIM; one suffices where the learned
         model is deterministic, and is all that is run then)
     :param num_steps: step limit of a simulated task (NUM_STEPS); beyond it the simulation fails

@@ -5,9 +5,9 @@ new task is selected; the selected task's model is (re)solved and its greedy pol
 
 The running tasks form a stack from a root child down to a leaf task (a task without
 child tasks, planned by its :class:`NodeModel`). A parent (the root or a composite task)
-selects its next child with its task-selection SMDP (:class:`sb3_csrl.smdp.TaskSelection`,
-Algorithms 2 and 3), uniformly at random (a baseline), or by input sets
-(:class:`InputSetSelection`: the one child whose input set holds and whose goal does not).
+selects its next child as its task-selection mode says (:data:`sb3_csrl.smdp.SELECTION_MODES`:
+the task-selection SMDP of Algorithms 2 and 3, SMDP-RMAX, uniformly at random, a fixed
+order, or the one child whose input set holds).
 """
 
 from __future__ import annotations
@@ -24,43 +24,11 @@ from sb3_csrl.common import check_choice, check_finite, check_positive_float, ch
 from sb3_csrl.model import FactoredModel, NodeModel, check_saved, optimistic_value
 from sb3_csrl.parents import ParentLearning
 from sb3_csrl.simulation import PackedRootModel
-from sb3_csrl.smdp import ExecutedTaskSelection, TaskSelection
-
-
-class InputSetSelection:
-    """Select the one root task whose input set holds and whose goal does not."""
-
-    def __init__(self, hierarchy: Hierarchy) -> None:
-        self.hierarchy = hierarchy
-        self.tasks = [hierarchy.node(name) for name in hierarchy.root]
-
-    def _applicable(self, states: np.ndarray) -> np.ndarray:
-        """Mask [N, n_tasks] of the tasks that may start in each state."""
-        return self.hierarchy.can_start(self.tasks, states)
-
-    def select_many(self, states: np.ndarray) -> np.ndarray:
-        """Index (into ``hierarchy.root``) of the task to run in each state [N, n_features];
-        -1 where no task can start."""
-        applicable = self._applicable(states)
-        count = applicable.sum(axis=1)
-        if np.any(count > 1):
-            i = int(np.flatnonzero(count > 1)[0])
-            state = dict(zip(self.hierarchy.feature_names, states[i].tolist()))
-            which = [t.name for t, ok in zip(self.tasks, applicable[i]) if ok]
-            raise ValueError(
-                f"tasks {which} can all start in state {state}; selection by input sets needs exactly one "
-                f"(make the input sets disjoint)"
-            )
-        return np.where(count == 1, np.argmax(applicable, axis=1), -1)
-
-    def select(self, state: Sequence[int]) -> str | None:
-        """The root task whose input set holds in ``state`` (``None``: none can start)."""
-        i = int(self.select_many(np.asarray([state], dtype=np.int64))[0])
-        return None if i < 0 else self.hierarchy.root[i]
+from sb3_csrl.smdp import SELECTION_MODES
 
 
 PLANNINGS = ("hierarchical", "global")
-TASK_SELECTIONS = ("simulation", "smdp_rmax", "random", "fixed_order", "input_sets")
+TASK_SELECTIONS = tuple(SELECTION_MODES)  # the modes' one definition: sb3_csrl.smdp.SELECTION_MODES
 EXPLORATIONS = ("rmax", "epsilon_greedy")
 COMPOSITE_PLANNING = ("smdp", "flat")
 MAX_THRESHOLD_RAISES = 4
@@ -96,11 +64,8 @@ class CSRLCore:
         (Theorem 1) and selects tasks; ``"global"`` plans over all components (the paper's
         improved Factored R-MAX), with termination from the root goal or learned
     :param tol: value-iteration tolerance (a change below it is not propagated further), > 0
-    :param task_selection: ``"simulation"`` (Algorithms 2 and 3), ``"smdp_rmax"`` (the SMDP
-        learned from real task executions, Brunskill & Li 2014), ``"random"`` (uniform among
-        the applicable tasks, the paper's "Random" baselines), ``"fixed_order"`` (the first
-        applicable task in ``task_order``) or ``"input_sets"`` (the one applicable task;
-        refuses overlapping input sets)
+    :param task_selection: a mode of :data:`sb3_csrl.smdp.SELECTION_MODES`: ``"simulation"``
+        (Algorithms 2 and 3), ``"smdp_rmax"``, ``"random"``, ``"fixed_order"`` or ``"input_sets"``
     :param num_sim: rollouts per SimulateTask (one suffices where the model is deterministic)
     :param num_steps: step limit of a simulated task (beyond it the simulation fails)
     :param smdp_refresh: real steps after which cached simulations are redone
@@ -208,18 +173,15 @@ class CSRLCore:
             for name in names
         }
         self.selections: dict[str, Any] = {}
-        self.selector = None
+        mode = SELECTION_MODES[task_selection]
+        self.draws = exploration == "epsilon_greedy" or mode.draws  # acting draws from rng
         if planning == "hierarchical":
-            if task_selection != "input_sets":
-                self.packed = PackedRootModel(self.model)
-                kind = ExecutedTaskSelection if task_selection == "smdp_rmax" else TaskSelection
-                composites = [n for n in hierarchy.executable_tasks() if hierarchy.is_composite(n) and n not in self.nodes]
-                for name in ["root", *composites]:
-                    self.selections[name] = kind(self, name)
-            else:
-                if any(hierarchy.is_composite(n) for n in hierarchy.root):
-                    raise ValueError("task_selection='input_sets' needs leaf tasks at the root; composite tasks need 'simulation'")
-                self.selector = InputSetSelection(hierarchy)
+            if mode.needs_leaf_roots and any(hierarchy.is_composite(n) for n in hierarchy.root):
+                raise ValueError(f"task_selection={task_selection!r} needs leaf tasks at the root; composite tasks need 'simulation'")
+            self.packed = PackedRootModel(self.model)
+            composites = [n for n in hierarchy.executable_tasks() if hierarchy.is_composite(n) and n not in self.nodes]
+            for name in ["root", *composites]:
+                self.selections[name] = mode.selection(self, name)
         self._settings = dict(
             planning=planning, tol=tol, num_sim=num_sim, num_steps=num_steps, smdp_refresh=smdp_refresh,
             max_smdp_states=max_smdp_states, max_cache=max_cache, composite_planning=composite_planning,
@@ -249,8 +211,6 @@ class CSRLCore:
         return self.selections[name].masks(tuple(int(v) for v in state))[1]
 
     def _select(self, parent: str, state: Sequence[int]) -> str | None:
-        if self.selector is not None:
-            return self.selector.select(state)
         return self.selections[parent].choose(tuple(int(v) for v in state))
 
     def act(self, state: Sequence[int]) -> int:
@@ -290,8 +250,7 @@ class CSRLCore:
         """What :meth:`act` may change besides the running tasks: the generator's state (only
         where acting draws: epsilon-greedy exploration, random task selection) and the stuck
         watch's counters. :meth:`restore_acting_state` puts them back after a failed step."""
-        draws = self.exploration == "epsilon_greedy" or self.task_selection == "random"
-        return (self.rng.bit_generator.state if draws else None, self._watch_leaf, self._watch_step, self._watch_changes)
+        return (self.rng.bit_generator.state if self.draws else None, self._watch_leaf, self._watch_step, self._watch_changes)
 
     def restore_acting_state(self, saved: tuple[Any, ...]) -> None:
         """Undo :meth:`act`'s draws and watch counters (a step that failed records nothing; a
@@ -372,22 +331,17 @@ class CSRLCore:
         if self.planning == "global":
             return self.nodes["root"].greedy_actions(states)
         names = list(self.nodes)
-        if self.selector is not None:
-            task = self.selector.select_many(states)
-            slot = np.array([names.index(n) for n in self.hierarchy.root], dtype=np.int64)
-            task = np.where(task >= 0, slot[np.maximum(task, 0)], -1)
-        else:
-            root = self.selections["root"]
-            applicable = root.applicable(states)
-            count = applicable.sum(axis=1)
-            task = np.full(states.shape[0], -1, dtype=np.int64)
-            # where exactly one leaf task can start, it is the choice: no SMDP needed
-            leaf_slot = np.array([names.index(c) if c in self.nodes else -1 for c in root.names], dtype=np.int64)
-            unique = count == 1
-            task[unique] = leaf_slot[np.argmax(applicable[unique], axis=1)]
-            for i in np.flatnonzero((task < 0) & (count > 0)).tolist():
-                leaf = self.leaf_for(states[i].tolist())
-                task[i] = -1 if leaf is None else names.index(leaf)
+        root = self.selections["root"]
+        applicable = root.applicable(states)
+        count = applicable.sum(axis=1)
+        task = np.full(states.shape[0], -1, dtype=np.int64)
+        # where exactly one leaf task can start, it is every mode's choice: no SMDP needed
+        leaf_slot = np.array([names.index(c) if c in self.nodes else -1 for c in root.names], dtype=np.int64)
+        unique = count == 1
+        task[unique] = leaf_slot[np.argmax(applicable[unique], axis=1)]
+        for i in np.flatnonzero((task < 0) & (count > 0)).tolist():
+            leaf = self.leaf_for(states[i].tolist())
+            task[i] = -1 if leaf is None else names.index(leaf)
         actions = np.full(states.shape[0], NO_TASK_ACTION, dtype=np.int64)
         for i, name in enumerate(names):
             rows = task == i
@@ -397,9 +351,6 @@ class CSRLCore:
 
     # -- the deployment policy (predict(deterministic=True)): the model as learned, no optimism ----
 
-    DEPLOYED_SELECTION = {"simulation": "simulation", "random": "simulation", "smdp_rmax": "simulation", "fixed_order": "fixed_order", "input_sets": "input_sets"}
-    """Task selection of the deployment policy: by simulation on the learned model (Algorithms
-    2 and 3), whatever explored, except the orders a user gives (``fixed_order``, ``input_sets``)."""
 
     def deployed(self) -> CSRLCore:
         """The learner as it would plan without exploring: a frozen copy of the counts in
@@ -407,14 +358,16 @@ class CSRLCore:
         ``m`` samples included) and a pair never seen leads to an absorbing state worth
         :meth:`FactoredModel.pessimistic_value` (0 unless rewards below 0 were seen), so
         that nothing depends on ``r_max``. Its greedy policy is the deployment policy; tasks
-        are selected as :data:`DEPLOYED_SELECTION` says. Built on first use and kept until
+        are selected by each mode's ``deployed`` mode (:data:`sb3_csrl.smdp.SELECTION_MODES`: by
+        simulation on the learned model whatever explored, except the orders a user gives,
+        ``fixed_order`` and ``input_sets``). Built on first use and kept until
         the learner observes again; the learner is not changed."""
         key = (self.steps, self.model.version, self._loads)
         if self._deployed is not None and self._deployed[0] == key:
             return self._deployed[1]
         twin = CSRLCore(
             self.hierarchy, m=1, gamma=self.gamma, r_max=0.0, **self._settings,
-            task_selection=self.DEPLOYED_SELECTION[self.task_selection], stuck_patience=None, seed=self.base_seed,
+            task_selection=SELECTION_MODES[self.task_selection].deployed, stuck_patience=None, seed=self.base_seed,
             exploration="epsilon_greedy", unknown_value=self.model.pessimistic_value(self.gamma), parent_learning=self.parent_learning,
         )
         twin.model.load_state_dict(self.model.state_dict())
@@ -433,8 +386,6 @@ class CSRLCore:
         """The leaf task that task selection picks in ``state`` as the model stands, descending
         from the root (a query; ``None`` where no root task can start)."""
         s = tuple(int(v) for v in state)
-        if self.selector is not None:
-            return self.selector.select(s)
         parent = "root"
         while True:
             child = self.selections[parent].query_choice(s)

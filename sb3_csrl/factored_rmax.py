@@ -44,8 +44,8 @@ class FactoredRMAX(CSRL):
         ``dbn=csrl_envs.pickup_place.diuk_dbn()`` is the looser DBN Diuk, Cohen & Littman
         (2008) gave Factored R-MAX, the like-for-like set-up for their published numbers
     :param task_selection: ``None`` plans over all features (flat Factored R-MAX); otherwise
-        the hierarchy's tasks run and are selected as in :class:`CSRL` (``"random"``,
-        ``"fixed_order"``, ``"simulation"``, ``"smdp_rmax"``)
+        the hierarchy's tasks run and are selected as in :class:`CSRL` (``"simulation"``,
+        ``"smdp_rmax"``, ``"random"``, ``"fixed_order"``, ``"input_sets"``)
     :param kwargs: everything else as in :class:`CSRL` (``m``, ``gamma``, ``r_max``, ...)
     """
 

@@ -28,7 +28,10 @@ action and *computes* the model of every composite MAXQ task from its children's
   R-MAX's fictitious state). The end of an episode is an absorbing state worth 0 that is
   terminal in every task, so its probability mass simply drops out of ``P``.
 - **Composite models.** For task ``i`` with policy ``pi_i`` over its children (a composite child
-  is available where its own termination does not hold), for every non-terminal ``s``:
+  is available where it is not *finished*: a task is finished where its termination holds or
+  where no child of it is available, as when every object is delivered in
+  ``CSRL/PickupPlace2-v0``, whose root has no primitive child; a finished state is a terminal
+  state of the task, worth 0 like the end of the episode), for every non-terminal ``s``:
   ``R_i(s) = R_pi(s)(s) + sum_{s' non-terminal} P_pi(s)(s'|s) R_i(s')`` and, for every terminal
   ``x``, ``P_i(x|s) = P_pi(s)(x|s) + sum_{s' non-terminal} P_pi(s)(s'|s) P_i(x|s')``. ``pi_i`` is
   greedy with respect to the values of task ``i`` (terminal states worth 0, so ``V_i = R_i``):
@@ -47,7 +50,11 @@ action and *computes* the model of every composite MAXQ task from its children's
 - **Execution.** Hierarchically greedy, re-evaluated every step (Jong & Stone plan at every
   step): from the root, take the greedy child in the current state, descend until a
   primitive action, execute it. :meth:`RMAXQCore.greedy_actions` applies the same rule to a
-  batch of states, so ``predict`` and training act alike. Ties go to the first child.
+  batch of states, so ``predict`` and training act alike. Ties go to the first child. Where the
+  root itself has no available child (the hierarchy is finished: every child task is), no action
+  matters to the model (the state is worth 0 whatever is done) and a query returns
+  :attr:`RMAXQCore.FINISHED_ACTION`, action 0, the first of equally good actions as ties go;
+  learning raises there instead, since the episode should have ended (:meth:`RMAXQCore.act`).
 
 R-MAXQ explores every (abstract state, primitive action) pair its hierarchy can reach ``m``
 times (the README's benchmark section counts them on ``CSRL/PickupPlace-v0``, with and without
@@ -238,6 +245,10 @@ class RMAXQCore:
     IMPROVE = 1e-11
     #: Relative margin within which children tie (the first one wins).
     TIE = 1e-9
+    #: What a query returns where the root has no available child (the hierarchy is finished):
+    #: there every action is worth the same to the model (the state is an exit worth 0), and ties
+    #: go to the first, action 0.
+    FINISHED_ACTION = 0
     #: Envelopes of at most this many states (and matrix entries) are solved with dense numpy;
     #: larger ones with scipy.sparse (dense BLAS on big blocks also oversubscribes threads).
     DENSE_STATES = 128
@@ -283,6 +294,8 @@ class RMAXQCore:
             t: [-1 if hierarchy.is_task(c) else hierarchy.action_index(c) for c in self.children[t]] for t in self.order
         }
         self.users = {a: [t for t in self.order if a in self.child_action[t]] for a in range(hierarchy.n_actions)}
+        # Only a task without a primitive child can run out of available children.
+        self._can_idle = {t: all(a < 0 for a in self.child_action[t]) for t in self.order}
         # Per task: cached models of the solved states (V_i = R_i, greedy child, exit distribution).
         self.value: dict[str, dict[int, float]] = {t: {} for t in self.order}
         self.choice: dict[str, dict[int, int]] = {t: {} for t in self.order}
@@ -324,6 +337,26 @@ class RMAXQCore:
             return np.zeros(0, dtype=bool)
         return self.hierarchy.terminal_mask(task, self.space[task].embed(flat))
 
+    def _idle(self, task: str, flat: np.ndarray) -> np.ndarray:
+        """Where no child of ``task`` is available, for states of the task's space: every child is
+        a task finished there (never for a task with a primitive child)."""
+        flat = np.asarray(flat, dtype=np.int64)
+        if not self._can_idle[task] or flat.size == 0:
+            return np.zeros(flat.shape[0], dtype=bool)
+        idle = np.ones(flat.shape[0], dtype=bool)
+        for child in self.children[task]:
+            idle &= self._finished(child, self.space[task].child_index(self.space[child], flat))
+        return idle
+
+    def _finished(self, task: str, flat: np.ndarray) -> np.ndarray:
+        """Where ``task`` is over, for states of its space: ``T_task`` holds or no child is
+        available (:meth:`_idle`). Finished states are the task's exits: a parent cannot invoke
+        it there, and its planning treats them as terminal, worth 0."""
+        done = self._terminal(task, flat)
+        if self._can_idle[task] and not done.all():
+            done[~done] = self._idle(task, flat[~done])
+        return done
+
     # -- acting and learning -------------------------------------------------------------
 
     def flat_one(self, state: Sequence[int]) -> int:
@@ -347,13 +380,21 @@ class RMAXQCore:
         """See :meth:`acting_state`."""
 
     def act(self, state: Sequence[int]) -> int:
-        """The hierarchically greedy primitive action in ``state``: from the root, descend greedy children."""
+        """The hierarchically greedy primitive action in ``state``: from the root, descend greedy children.
+
+        Learning never acts where the root has no available child (the hierarchy is finished:
+        every objective is done, and the env should have ended the episode): that raises a
+        :class:`HierarchyError` rather than learning from steps the hierarchy cannot use
+        (a query returns :attr:`FINISHED_ACTION` there, see :meth:`greedy_actions`).
+        """
         start = time.perf_counter()
         self.flat_one(state)  # checks the state
         task = self.root
         while True:
             s = self.space[task].index_one(state)
-            if s not in self.value[task]:
+            if s not in self.value[task]:  # a cached state is never finished: checked on a miss only
+                if task == self.root and self._can_idle[task] and self._idle(task, np.array([s], dtype=np.int64))[0]:
+                    self._refuse_finished(state)
                 self._solve(task, [s])
             j = self.choice[task][s]
             a = self.child_action[task][j]
@@ -362,6 +403,16 @@ class RMAXQCore:
             task = self.children[task][j]
         self.planning_time += time.perf_counter() - start
         return a
+
+    def _refuse_finished(self, state: Sequence[int]) -> None:
+        """Raise: :meth:`act` was asked to act where the root has no available child."""
+        named = dict(zip(self.hierarchy.feature_names, np.atleast_1d(np.asarray(state)).tolist()))
+        raise HierarchyError(
+            f"the root {self.root!r} has no available child in state {named}: every child task is finished there "
+            f"(terminal, or with no available child), so the hierarchy has nothing left to do, but the episode "
+            f"did not end. End the episode where every child of the root is finished (terminated=True), or give "
+            f"the root a child that applies there (a primitive action, or a task not terminal there)"
+        )
 
     def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool, episode_end: bool = False) -> None:
         """Count one real transition in every model of the action (one per feature set of the
@@ -383,11 +434,23 @@ class RMAXQCore:
                     self._invalidate(block)
 
     def greedy_actions(self, states: np.ndarray) -> np.ndarray:
-        """Hierarchically greedy actions for feature vectors [N, n_features] (the root's choice, descended)."""
+        """Hierarchically greedy actions for feature vectors [N, n_features] (the root's choice, descended).
+
+        Total: where the root has no available child (the hierarchy is finished, e.g. every
+        object delivered in ``CSRL/PickupPlace2-v0``, a state where the episode has ended) the
+        action is :attr:`FINISHED_ACTION` (0): the model values every action there alike (the
+        state is an exit worth 0) and ties go to the first. A composite task reached on the way
+        down always has an available child (it was chosen because it is not finished).
+        """
         start = time.perf_counter()
         flat = self.flat(states)
         out = np.empty(flat.shape[0], dtype=np.int64)
-        pending: dict[str, list[np.ndarray]] = {self.root: [np.arange(flat.shape[0])]}
+        rows = np.arange(flat.shape[0])
+        if self._can_idle[self.root]:
+            idle = self._idle(self.root, self.space[self.root].index(np.asarray(states, dtype=np.int64).reshape(-1, len(self.nvec))))
+            out[idle] = self.FINISHED_ACTION
+            rows = rows[~idle]
+        pending: dict[str, list[np.ndarray]] = {self.root: [rows]} if rows.size else {}
         for task in self.order:  # parents before children: every task's states arrive before it runs
             if task not in pending:
                 continue
@@ -442,8 +505,11 @@ class RMAXQCore:
         the values of the task's features (all features without state abstraction)."""
         space = self.space[task]
         s = space.index(np.asarray(state, dtype=np.int64).reshape(1, -1))
-        if self._terminal(task, s)[0]:
-            raise ValueError(f"task {task!r} is terminal in state {list(state)}: it has no model there")
+        if self._finished(task, s)[0]:
+            raise ValueError(
+                f"task {task!r} is terminal in state {list(state)} (its termination holds or no child of it is "
+                f"available): it has no model there"
+            )
         self.ensure(task, s)
         s0 = int(s[0])
         states, probs = self.exits[task][s0]
@@ -481,7 +547,7 @@ class RMAXQCore:
                 continue
             child_space = self.space[child]
             at = space.child_index(child_space, frontier)
-            available = ~self._terminal(child, at)
+            available = ~self._finished(child, at)
             if not available.any():
                 continue
             at, rows, parents = at[available], rows_of[available] + j, frontier[available]
@@ -522,7 +588,7 @@ class RMAXQCore:
             nxt = []
             if fresh:
                 arr = np.asarray(fresh, dtype=np.int64)
-                for x, terminal in zip(fresh, self._terminal(task, arr).tolist()):
+                for x, terminal in zip(fresh, self._finished(task, arr).tolist()):
                     if terminal:
                         exit_of[x] = len(exit_of)
                     elif x in cached:
@@ -556,11 +622,13 @@ class RMAXQCore:
         R = np.full(n * k, -np.inf)
         R[np.asarray(rec["r_row"], dtype=np.int64)] = rec["r"]
         stuck = np.flatnonzero(np.isneginf(R.reshape(n, k).max(axis=1)))
-        if stuck.size:
-            state = dict(zip(self.hierarchy.feature_names, self.features(np.array([states[stuck[0]]]))[0].tolist()))
+        if stuck.size:  # only a source can be finished (grown states are exits there): a caller's error
+            space = self.space[task]
+            values = space.embed(np.array([states[stuck[0]]]))[0, list(space.features)].tolist()
+            state = dict(zip([self.hierarchy.feature_names[f] for f in space.features], values))
             raise HierarchyError(
-                f"task {task!r} has no available child in state {state}: it is not terminal there, but it has no "
-                f"primitive child and every child task is terminal there"
+                f"task {task!r} has no available child in state {state}: every child task is finished there, so the "
+                f"task is finished and has no model there; ask for its model only where it is not finished"
             )
         dense = n <= self.DENSE_STATES and n * k * width <= self.DENSE_ENTRIES
         if dense:
@@ -801,7 +869,10 @@ class RMAXQ(TabularModelBased):
     id. The MAXQ hierarchy comes from ``maxq_hierarchy=`` or from the env's
     ``metadata["csrl_maxq_hierarchy"]`` (the bundled envs and Taxi-v4 wrapped in
     :class:`csrl_envs.taxi.TaxiFeatures` carry theirs). See the module docstring for the algorithm;
-    the policy is hierarchically greedy and re-evaluated at every step.
+    the policy is hierarchically greedy and re-evaluated at every step. ``predict`` is total: where
+    the hierarchy is finished (the root has no available child, e.g. every object delivered in
+    ``CSRL/PickupPlace2-v0``) it returns action 0 (:attr:`RMAXQCore.FINISHED_ACTION`), while
+    ``learn`` refuses to act there (the env should have ended the episode).
 
     :param policy: the policy class or alias (``"TabularPolicy"``), or the env when ``env`` is omitted
     :param env: the environment (gymnasium env, VecEnv with one env, or registered id)

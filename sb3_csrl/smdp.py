@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from collections.abc import Callable
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -672,28 +673,47 @@ class TaskSelection:
         return smdp.greedy_at(smdp.index[state])
 
     def choose(self, state: tuple[int, ...]) -> str | None:
-        """The child task to run next from the real ``state`` (``None``: none can start)."""
-        selection = self.core.task_selection
-        if selection == "random":
-            candidates = np.flatnonzero(self.masks(state)[0])
-            return None if len(candidates) == 0 else self.names[int(self.core.rng.choice(candidates))]
-        if selection == "fixed_order":
-            return self.first_in_order(state)
-        i = self.best_child(state)
+        """The child task to run next from the real ``state`` (``None``: none can start), as
+        the learner's mode says (:data:`SELECTION_MODES`)."""
+        i = SELECTION_MODES[self.core.task_selection].choose(self, state)
         return None if i is None else self.names[i]
 
     def query_choice(self, state: tuple[int, ...]) -> str | None:
         """The child :meth:`choose` would run from ``state`` as the model stands, without
-        changing the learner (``predict``). Random task selection answers with the first
-        applicable child: a query draws nothing from the learner's generator."""
-        selection = self.core.task_selection
-        if selection == "random":
-            candidates = np.flatnonzero(self.masks(state)[0])
-            return None if len(candidates) == 0 else self.names[int(candidates[0])]
-        if selection == "fixed_order":
-            return self.first_in_order(state)
-        i = self.best_child(state, query=True)
+        changing the learner (``predict``): the mode's query, which draws nothing."""
+        i = SELECTION_MODES[self.core.task_selection].query(self, state)
         return None if i is None else self.names[i]
+
+    def applicable_children(self, state: tuple[int, ...]) -> np.ndarray:
+        """Indices of the children that can start in ``state``."""
+        return np.flatnonzero(self.masks(state)[0])
+
+    def random_child(self, state: tuple[int, ...]) -> int | None:
+        """``"random"``: uniform among the applicable children (the learner's generator)."""
+        candidates = self.applicable_children(state)
+        return None if len(candidates) == 0 else int(self.core.rng.choice(candidates))
+
+    def first_applicable(self, state: tuple[int, ...]) -> int | None:
+        """The first applicable child: ``"random"``'s answer to a query, which draws nothing."""
+        candidates = self.applicable_children(state)
+        return None if len(candidates) == 0 else int(candidates[0])
+
+    def only_applicable(self, state: tuple[int, ...]) -> int | None:
+        """``"input_sets"``: the one child whose input set holds (and goal does not); two are an error."""
+        candidates = self.applicable_children(state)
+        if len(candidates) > 1:
+            names = self.core.hierarchy.feature_names
+            raise ValueError(
+                f"tasks {[self.names[i] for i in candidates]} can all start in state {dict(zip(names, state))}; "
+                f"selection by input sets needs exactly one (make the input sets disjoint)"
+            )
+        return None if len(candidates) == 0 else int(candidates[0])
+
+    def ordered_child(self, state: tuple[int, ...]) -> int | None:
+        """``"fixed_order"``: :meth:`first_in_order` as an index."""
+        name = self.first_in_order(state)
+        return None if name is None else self.names.index(name)
+
     def first_in_order(self, state: tuple[int, ...]) -> str | None:
         """``"fixed_order"``: the first applicable child in the root's ``task_order`` (a list
         of names, or a callable ``state dict -> name``); composite tasks use their children's order."""
@@ -716,6 +736,21 @@ class TaskSelection:
             if applicable[self.names.index(name)]:
                 return name
         return None
+
+
+class SelectionMode(NamedTuple):
+    """One task-selection mode (``CSRL(task_selection=...)``): how a parent picks its child
+    while learning and in a query, and what else depends on the mode. A new mode is one
+    entry of :data:`SELECTION_MODES` (its functions take the parent's :class:`TaskSelection`
+    and a state, and return a child index or ``None``)."""
+
+    doc: str  # what the mode does, one line (the docs' list is checked against these)
+    choose: Callable[[TaskSelection, tuple[int, ...]], int | None]  # while learning (Alg. 1, line 19)
+    query: Callable[[TaskSelection, tuple[int, ...]], int | None]  # predict: draws nothing, changes nothing
+    deployed: str  # the mode of the deployment policy (predict(deterministic=True))
+    selection: type[TaskSelection]  # the parent's selection class
+    draws: bool = False  # acting draws from the learner's generator
+    needs_leaf_roots: bool = False  # the root's children must be leaf tasks
 
 
 class ExecutedTaskSelection(TaskSelection):
@@ -815,3 +850,30 @@ class ExecutedTaskSelection(TaskSelection):
             self._records.setdefault((tuple(start), i), []).append((tuple(end), dur, ret, bool(ended)))
         self.executions = int(np.asarray(arrays["executions"]).reshape(-1)[0])
         self.record_version += 1
+
+
+SELECTION_MODES: dict[str, SelectionMode] = {
+    "simulation": SelectionMode(
+        "the task-selection SMDP of Algorithms 2 and 3, its parameters simulated on the learned task models "
+        "(a unique applicable task is taken directly)",
+        lambda sel, s: sel.best_child(s), lambda sel, s: sel.best_child(s, query=True), "simulation", TaskSelection,
+    ),
+    "smdp_rmax": SelectionMode(
+        "SMDP-RMAX: the task-selection SMDP learned from real task executions (Brunskill & Li 2014)",
+        lambda sel, s: sel.best_child(s), lambda sel, s: sel.best_child(s, query=True), "simulation", ExecutedTaskSelection,
+    ),
+    "random": SelectionMode(
+        "uniform among the applicable tasks (the paper's Random baselines)",
+        TaskSelection.random_child, TaskSelection.first_applicable, "simulation", TaskSelection, draws=True,
+    ),
+    "fixed_order": SelectionMode(
+        "the first applicable task in task_order (a list of root tasks, or a callable state dict -> name)",
+        TaskSelection.ordered_child, TaskSelection.ordered_child, "fixed_order", TaskSelection,
+    ),
+    "input_sets": SelectionMode(
+        "the one task whose input set holds (overlapping input sets are refused)",
+        TaskSelection.only_applicable, TaskSelection.only_applicable, "input_sets", TaskSelection, needs_leaf_roots=True,
+    ),
+}
+"""Every task-selection mode, by name: the one place a mode is defined (``TASK_SELECTIONS``,
+the deployment policy's modes and the acting generator's use are read from it)."""

@@ -125,3 +125,53 @@ def test_every_suite_makes_its_specs():
     assert n_envs == 1 and "env_wrapper" not in settings
     assert json.dumps(settings)  # plain data: it travels to workers
     assert np.isfinite(settings["learning_rate"])
+
+
+ROWS = [(suite, algo, env.label) for suite, s in SUITES.items() for algo in s.algorithms for env in s.envs]
+
+
+def _spec(suite_name: str, algo: str, env_label: str, monkeypatch):
+    """The run :meth:`Suite.specs` makes for one row on one env (seed 0). Its ``info`` (optimal
+    and random mean returns, 20 s for ``N8``) only sets ``spec.optimal``, which the model never
+    reads: a placeholder stands in, in a cache of this test's own."""
+    import sb3_csrl.benchmark.suites as suites_module
+    from sb3_csrl.benchmark.report import EnvInfo
+
+    suite = SUITES[suite_name]
+    monkeypatch.setattr(suites_module, "_ENV_INFO", {})
+    monkeypatch.setattr(suite, "info", lambda env: EnvInfo(env.label, 0.0, 0.0))
+    (spec,) = suite.specs(1, None, None, [algo], [env_label])
+    return spec
+
+
+@pytest.mark.parametrize("suite_name, algo, env_label", ROWS, ids=["/".join(row) for row in ROWS])
+def test_every_row_builds_its_model_on_every_env(suite_name, algo, env_label, monkeypatch):
+    """Every row of every suite constructs its model on its env as a run does (``make_model``:
+    settings, objects resolved, env made with its kwargs and wrapper; DQN and PPO with their rl-zoo
+    settings), and predicts an action for each of the env's reset observations, without learning:
+    a typo in a row fails here, not hours into the benchmark."""
+    spec = _spec(suite_name, algo, env_label, monkeypatch)
+    model = runs_module.make_model(spec, None)
+    env = model.get_env()
+    try:
+        actions, _ = model.predict(env.reset(), deterministic=True)
+        assert len(actions) == env.num_envs == spec.n_envs
+        assert all(model.action_space.contains(a) for a in actions)
+        assert model.num_timesteps == 0
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("field, typo, error, named", [
+    ("settings", {"task_selecton": "random"}, TypeError, "task_selecton"),
+    ("objects", {"task_order": "csrl_envs.household:fixed_room_ordr"}, AttributeError, "fixed_room_ordr"),
+    ("env_kwargs", {"sparce": True}, TypeError, "sparce"),
+])
+def test_a_typo_in_a_row_fails_the_build_by_name(field, typo, error, named, monkeypatch):
+    """What the test above catches: a row with a misspelled setting, ``objects`` reference or env
+    keyword does not build, and the error names the misspelling."""
+    from dataclasses import replace
+
+    spec = _spec("fig8", "multi_frmax", "Household", monkeypatch)
+    with pytest.raises(error, match=named):
+        runs_module.make_model(replace(spec, **{field: {**getattr(spec, field), **typo}}), None)

@@ -19,6 +19,8 @@ from sb3_csrl.benchmark.metrics import is_optimal
 from csrl_envs.taxi import TaxiFeatures, taxi_decode, taxi_maxq_hierarchy
 from sb3_csrl.rmaxq import END, RMAXQCore
 
+from conftest import assert_same_state, learned_state
+
 ENV_ID = "CSRL/PickupPlace-v0"
 DATA = pathlib.Path(__file__).parent / "data"
 GAMMA = 0.9
@@ -333,6 +335,145 @@ def test_two_objects_run():
     model = RMAXQ("CSRL/PickupPlace2-v0", seed=0).learn(600)
     assert model.core.stats()["visited_pairs"] > 0
     assert model.maxq_hierarchy.task("get_2").children[0] == "pickup_2"
+
+
+# -- finished states: where the root has no available child ---------------------------------------
+#
+# A root with composite children only is finished where every child is: there it has nothing to
+# choose (every object delivered in CSRL/PickupPlace2-v0). Such a state is an exit of the root,
+# worth 0 like the end of the episode; a query returns RMAXQCore.FINISHED_ACTION (0) there.
+
+
+def finishing_hierarchy() -> MaxQHierarchy:
+    """x = 0..3; "up" (right) ends at 3, "down" (left) at 0 and 3: at x = 3 both are finished."""
+    return MaxQHierarchy(
+        features={"x": 4},
+        actions=["left", "right"],
+        tasks=[
+            MaxQTask("root", ["up", "down"]),
+            MaxQTask("up", ["right"], terminal={"x": 3}),
+            MaxQTask("down", ["left"], terminal={"x": [0, 3]}),
+        ],
+        r_max=1.0,
+    )
+
+
+def finishing_core() -> RMAXQCore:
+    """Every pair known (m = 1): left x -> x - 1 (r -1), right x -> x + 1 (r -1; 5 from 2 to 3);
+    reaching 3 does not end the episode in the counts (an env that fails to, or a mixture)."""
+    core = RMAXQCore(finishing_hierarchy(), m=1, gamma=GAMMA, r_max=1.0)
+    for x in range(1, 4):
+        core.observe([x], 0, -1.0, [x - 1], False)
+    for x in range(3):
+        core.observe([x], 1, 5.0 if x == 2 else -1.0, [x + 1], False)
+    return core
+
+
+def test_a_finished_state_is_an_exit_of_the_root_worth_nothing():
+    core = finishing_core()
+    # By hand: R_up(2) = 5, P_up(3|2) = 0.9; R_up(0) = -1 + 0.9 (-1 + 0.9 * 5) = 2.15.
+    # R_down(2) = -1 + 0.9 * -1 = -1.9, P_down(0|2) = 0.81. The root at 2: up earns 5 and exits
+    # at 3 (finished: worth 0); down earns -1.9 + 0.81 * V_root(0), V_root(0) = R_up(0) = 2.15.
+    assert -1.9 + 0.81 * 2.15 < 5.0
+    reward, exits = core.composite_model("root", [2])
+    assert reward == pytest.approx(5.0, abs=1e-12) and exits == {(3,): pytest.approx(0.9, abs=1e-12)}
+    assert core.composite_model("root", [0]) == (pytest.approx(2.15, abs=1e-12), {(3,): pytest.approx(0.729, abs=1e-12)})
+    with pytest.raises(ValueError, match="no child of it is available"):
+        core.composite_model("root", [3])
+
+
+def test_queries_are_total_where_the_root_has_no_available_child():
+    core = finishing_core()
+    before = {k: v.numpy().copy() for k, v in core.state_dict().items()}
+    states = np.array([[3], [0], [1], [2], [3]])
+    np.testing.assert_array_equal(core.greedy_actions(states), [RMAXQCore.FINISHED_ACTION, 1, 1, 1, RMAXQCore.FINISHED_ACTION])
+    np.testing.assert_array_equal(core.deployed_actions(states), [RMAXQCore.FINISHED_ACTION, 1, 1, 1, RMAXQCore.FINISHED_ACTION])
+    np.testing.assert_array_equal(core.greedy_actions(np.array([[3], [3]])), [0, 0])  # no state left to plan
+    assert_same_state(before, {k: v.numpy().copy() for k, v in core.state_dict().items()})
+    # Learning never acts there: the env should have ended the episode.
+    with pytest.raises(HierarchyError, match=r"no available child in state \{'x': 3\}.*the episode did not end"):
+        core.act([3])
+    assert core.act([2]) == 1
+
+
+class NoEnd(gym.Env):
+    """x = 0..3, left / right, never terminates (not even at 3, where the hierarchy is finished)."""
+
+    observation_space = gym.spaces.Discrete(4)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = 2
+        return self.x, {}
+
+    def step(self, action):
+        self.x = min(3, self.x + 1) if action == 1 else max(0, self.x - 1)
+        return self.x, -1.0, False, False, {}
+
+
+def test_learning_where_the_env_does_not_end_a_finished_hierarchy_says_so():
+    model = RMAXQ(NoEnd(), maxq_hierarchy=finishing_hierarchy(), m=1, seed=0)
+    with pytest.raises(HierarchyError, match="the episode did not end"):
+        model.learn(50)
+    assert model.num_timesteps == 1  # 2 -> 3 by the optimistic right; the step at 3 is refused
+    assert model.predict(3)[0] == RMAXQCore.FINISHED_ACTION
+
+
+def pickup_place_n_states() -> np.ndarray:
+    """Every robot cell and status pair of CSRL/PickupPlace2-v0 for a few object and destination
+    landmarks (shared ones too), so every finished state (both delivered) of those landmarks."""
+    landmarks = [(0, 1, 2, 3), (4, 5, 4, 6), (7, 0, 7, 0), (3, 2, 1, 2)]  # object_1, destination_1, object_2, destination_2
+    return np.array([
+        [robot, o1, s1, d1, o2, s2, d2]
+        for o1, d1, o2, d2 in landmarks for robot in range(100) for s1 in range(3) for s2 in range(3)
+    ])
+
+
+def pickup_place_states() -> np.ndarray:
+    exact = pickup_place_exact_model()
+    return exact.features(np.arange(exact.n_states))
+
+
+def nowhere(states: np.ndarray) -> np.ndarray:
+    return np.zeros(len(states), dtype=bool)
+
+
+def both_delivered(states: np.ndarray) -> np.ndarray:
+    return (states[:, 2] == pickup_place_n.DELIVERED) & (states[:, 5] == pickup_place_n.DELIVERED)
+
+
+# env, its states, where its root is finished (independently of the code), steps to learn
+TOTAL_CASES = {
+    "pickup_place": (lambda: gym.make(ENV_ID), pickup_place_states, nowhere, 1_000),
+    "taxi": (lambda: TaxiFeatures(gym.make("Taxi-v4")), lambda: np.array([taxi_decode(s) for s in range(500)]), nowhere, 2_000),
+    "pickup_place_2": (lambda: gym.make("CSRL/PickupPlaceN-v0", n_objects=2), pickup_place_n_states, both_delivered, 1_000),
+}
+
+
+@pytest.mark.parametrize("case", list(TOTAL_CASES))
+def test_predict_is_total_and_pure_on_every_state(case):
+    """Every state of every bundled env R-MAXQ can run (a sample of CSRL/PickupPlace2-v0's 3.7
+    million, with every status pair), goal and terminal states included, before and after some
+    learning: an action of the action space, both modes, and the learner unchanged.
+    (CSRL/Household-v0 has no MAXQ hierarchy: ``test_household_cannot_be_expressed_in_maxq``.)"""
+    make_env, make_states, where_finished, steps = TOTAL_CASES[case]
+    model = RMAXQ(make_env(), seed=0)
+    states = make_states()
+    finished = where_finished(states)
+    for learn in (0, steps):
+        if learn:
+            model.learn(learn, reset_num_timesteps=False)
+        before, timesteps = learned_state(model), model.num_timesteps
+        for deterministic in (True, False):
+            actions, _ = model.predict(states, deterministic=deterministic)
+            assert actions.shape == (len(states),) and actions.dtype.kind == "i"
+            assert all(model.action_space.contains(int(a)) for a in np.unique(actions))
+            assert (actions[finished] == 0).all()  # the documented action where the hierarchy is finished
+            for state in states[finished][:3]:  # one observation at a time too
+                assert model.predict(state, deterministic=deterministic)[0] == 0
+        assert_same_state(before, learned_state(model))
+        assert model.num_timesteps == timesteps
 
 
 # -- the SB3 interface -------------------------------------------------------------------------
