@@ -466,7 +466,8 @@ class CSRLCore:
         """Refuse a saved state no learner could have made, before any of it is used: what
         :meth:`state_dict` does not write, non-finite values, a reach outside [0, 1], a
         threshold below ``m``, a running task that is not one, negative step counts."""
-        known = set(self.state_dict())
+        known = {f"{kind}.{name}" for kind in ("values", "reach", "threshold", "pending") for name in self.nodes}
+        known |= {"stack", "runs.start", "runs.progress", "steps"}  # what state_dict writes besides model.* and smdp.*
         for key in state:
             if key not in known and not key.startswith(("model.", "smdp.")):
                 raise ValueError(f"{key}: not part of a {self.hierarchy.root} CSRL state (saved with another hierarchy or algorithm)")
