@@ -40,11 +40,12 @@ autodoc_preserve_defaults = True
 html_theme = "furo"
 html_title = f"sb3-csrl {release}"
 
-#: The environment classes whose docstring is a gymnasium card, and the page that shows it.
+#: The environment classes whose docstring is a gymnasium card, and the page that shows it:
+#: from the registry of bundled environments (:data:`csrl_envs.BUNDLED_ENVS`).
 ENV_CARDS = {
-    "PickupPlaceEnv": (csrl_envs.PickupPlaceEnv, "environments/pickup_place"),
-    "PickupPlaceNEnv": (csrl_envs.PickupPlaceNEnv, "environments/pickup_place_n"),
-    "HouseholdEnv": (csrl_envs.HouseholdEnv, "environments/household"),
+    entry.env_class.__name__: (entry.env_class, f"environments/{entry.card}")
+    for entry in csrl_envs.BUNDLED_ENVS
+    if entry.env_class is not None
 }
 
 _ROLE = re.compile(r"(?<![\w`]):(func|class|meth|mod|data|attr|exc):`([^`]+)`")
@@ -57,12 +58,23 @@ def card_markdown(cls: type) -> str:
     return f"```{{py:currentmodule}} {cls.__module__}\n```\n\n{text}\n"
 
 
-def write_env_cards() -> None:
-    out = HERE / "_generated"
+def environments_index() -> str:
+    """The environments index's generated part: the registry's table and the cards' toctree."""
+    pages = "\n".join(entry.card for entry in csrl_envs.BUNDLED_ENVS)
+    return f"{csrl_envs.registry.env_table()}\n```{{toctree}}\n:hidden:\n\n{pages}\n```\n"
+
+
+def write_generated(out: Path = HERE / "_generated") -> None:
+    """Write ``docs/_generated/``: each card (``<Class>.md``) and the environments index's table
+    (``environments.md``); a file there that the registry no longer makes is removed, so a
+    leftover cannot stand in for a missing card."""
     out.mkdir(exist_ok=True)
-    for name, (cls, _) in ENV_CARDS.items():
-        path = out / f"{name}.md"
-        text = card_markdown(cls)
+    files = {f"{name}.md": card_markdown(cls) for name, (cls, _) in ENV_CARDS.items()}
+    files["environments.md"] = environments_index()
+    for stale in set(p.name for p in out.iterdir()) - set(files):
+        (out / stale).unlink()
+    for name, text in files.items():
+        path = out / name
         if not path.exists() or path.read_text() != text:  # unchanged files keep Sphinx's cache valid
             path.write_text(text)
 
@@ -76,7 +88,7 @@ def point_to_card(app, what, name, obj, options, lines) -> None:
             lines[:] = [summary, "", f"The environment's card (from this docstring): :doc:`/{page}`.", ""]
 
 
-write_env_cards()
+write_generated()
 
 
 def setup(app):

@@ -13,9 +13,8 @@
 The environment classes carry the same hierarchy, DBN and MAXQ hierarchy in their
 ``metadata`` when made directly (``CSRL(PickupPlaceEnv())``). For gymnasium's own
 ``Taxi-v4``, :mod:`csrl_envs.taxi` has the wrappers (:data:`GYMNASIUM_WRAPPERS`).
+All of them are entries of one registry, :data:`BUNDLED_ENVS` (:mod:`csrl_envs.registry`).
 """
-
-import gymnasium
 
 from .exact import ExactModel, TabularMDP
 from .household import HouseholdEnv, household_dbn, household_hierarchy, make_household
@@ -36,9 +35,13 @@ from .pickup_place_n import (
     pickup_place_n_features,
     pickup_place_n_hierarchy,
 )
+from .registry import BUNDLED_ENVS, GYMNASIUM_WRAPPERS, BundledEnv, bundled_env, register_envs
 
 __all__ = [
     "ACTION_NAMES",
+    "BUNDLED_ENVS",
+    "BundledEnv",
+    "bundled_env",
     "GYMNASIUM_WRAPPERS",
     "FEATURES",
     "ExactModel",
@@ -60,17 +63,4 @@ __all__ = [
     "pickup_place_n_hierarchy",
 ]
 
-GYMNASIUM_WRAPPERS = {"Taxi-v4": ("csrl_envs.taxi:TaxiHierarchy", "csrl_envs.taxi:TaxiFeatures")}
-"""gymnasium id -> the wrappers this package ships for it, ``module:callable``: the one giving it
-a CSRL hierarchy and its DBN (CSRL, Factored R-MAX), and the one giving it a MAXQ hierarchy
-(R-MAXQ); ``csrl-train --wrapper`` names them when such an env lacks what the algorithm needs."""
-
-_REGISTRATIONS = {
-    "CSRL/Household-v0": "csrl_envs.household:make_household",
-    "CSRL/PickupPlace-v0": "csrl_envs.pickup_place:make_pickup_place",
-    "CSRL/PickupPlace2-v0": "csrl_envs.pickup_place_n:make_pickup_place_2",
-    "CSRL/PickupPlaceN-v0": "csrl_envs.pickup_place_n:make_pickup_place_n",
-}
-for _env_id, _entry_point in _REGISTRATIONS.items():
-    if _env_id not in gymnasium.registry:
-        gymnasium.register(id=_env_id, entry_point=_entry_point, max_episode_steps=1000)
+register_envs()

@@ -28,7 +28,7 @@ TAXI_FEATURES = {"row": 5, "col": 5, "passenger": 5, "destination": 4}  # passen
 TAXI_ACTIONS = ["south", "north", "east", "west", "pickup", "dropoff"]
 
 
-class TaxiFeatures(gym.ObservationWrapper):
+class TaxiFeatures(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     """Taxi-v4 with its ``Discrete(500)`` state decoded into ``MultiDiscrete([5, 5, 5, 4])``,
     carrying its MAXQ hierarchy.
 
@@ -37,7 +37,8 @@ class TaxiFeatures(gym.ObservationWrapper):
     """
 
     def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self)  # env.spec can re-make it (check_env, gym.make(env.spec))
+        gym.ObservationWrapper.__init__(self, env)
         if not (isinstance(env.observation_space, spaces.Discrete) and int(env.observation_space.n) == 500):
             raise HierarchyError(f"TaxiFeatures wraps Taxi-v4 (Discrete(500)); this env observes {env.observation_space}")
         self.observation_space = spaces.MultiDiscrete(list(TAXI_FEATURES.values()), dtype=np.int64)
@@ -111,8 +112,9 @@ def taxi_dbn() -> dict[str, dict[str, list[str]]]:
     }
 
 
-class TaxiHierarchy(HierarchyWrapper):
+class TaxiHierarchy(HierarchyWrapper, gym.utils.RecordConstructorArgs):
     """Taxi-v4 observed as :func:`taxi_hierarchy`'s features, carrying that hierarchy and its DBN."""
 
     def __init__(self, env: gym.Env) -> None:
-        super().__init__(env, taxi_hierarchy(), decoder=decode_taxi, dbn=taxi_dbn())
+        gym.utils.RecordConstructorArgs.__init__(self)  # env.spec can re-make it (check_env, gym.make(env.spec))
+        HierarchyWrapper.__init__(self, env, taxi_hierarchy(), decoder=decode_taxi, dbn=taxi_dbn())

@@ -175,3 +175,15 @@ def test_a_typo_in_a_row_fails_the_build_by_name(field, typo, error, named, monk
     spec = _spec("fig8", "multi_frmax", "Household", monkeypatch)
     with pytest.raises(error, match=named):
         runs_module.make_model(replace(spec, **{field: {**getattr(spec, field), **typo}}), None)
+
+
+def test_the_readme_lists_every_suite():
+    """The README's table of suites has one row per suite of ``SUITES``, and no other."""
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    table = readme[readme.index("| suite | what it runs |"):]
+    table = table[: table.index("\n\n")]
+    listed = [line.split("`")[1] for line in table.splitlines()[2:]]
+    assert sorted(listed) == sorted(SUITES), "README.md's table of suites and sb3_csrl.benchmark.suites.SUITES differ"
+

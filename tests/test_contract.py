@@ -14,14 +14,14 @@ import pytest
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-import sb3_csrl  # noqa: F401  (registers the environments)
+import sb3_csrl  # registers the environments
 from conftest import StopAfter, assert_same_state, continue_on_a_fresh_env, learned_state
 from csrl_envs.pickup_place import pickup_place_exact_model
 from sb3_csrl import CSRL, RMAXQ, FactoredEpsilonGreedy, FactoredRMAX
 from sb3_csrl.execution import CSRLCore
 
 ENV_ID = "CSRL/PickupPlace-v0"
-ALGORITHMS = [CSRL, FactoredRMAX, FactoredEpsilonGreedy, RMAXQ]
+ALGORITHMS = list(sb3_csrl.ALGORITHMS.values())  # a new baseline entered there is covered here
 CSRL_SCALARS = ["csrl/known_fraction", "csrl/replans", "csrl/planning_time", "csrl/simulations", "csrl/threshold_raises"]
 OWN_SCALARS = {CSRL: CSRL_SCALARS, FactoredRMAX: CSRL_SCALARS, FactoredEpsilonGreedy: CSRL_SCALARS, RMAXQ: ["rmaxq/known_pairs", "rmaxq/planning_time", "rmaxq/solves"]}
 

@@ -25,7 +25,7 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import ActorCriticPolicy
 
-import sb3_csrl  # noqa: F401  (registers the environments)
+import sb3_csrl  # registers the environments
 from conftest import assert_same_state, learned_state
 from sb3_csrl import CSRL, RMAXQ, FactoredEpsilonGreedy, FactoredRMAX, Hierarchy, HierarchyError, HierarchyWrapper, Task
 from sb3_csrl.maxq import MaxQHierarchy
@@ -136,7 +136,7 @@ def poisoned(tmp_path, cls=CSRL, **kwargs):
     return path, marker
 
 
-@pytest.mark.parametrize("cls", [CSRL, FactoredRMAX, FactoredEpsilonGreedy, RMAXQ])
+@pytest.mark.parametrize("cls", list(sb3_csrl.ALGORITHMS.values()))
 def test_safe_load_unpickles_nothing(tmp_path, cls):
     path, marker = poisoned(tmp_path, cls)
     model = cls.load(path, env=gym.make(ENV_ID), safe=True)

@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import importlib
-import warnings
 from collections import deque
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
-import csrl_envs
 from csrl_envs.household import (
     ACTION_NAMES,
     FEATURES,
@@ -83,14 +79,6 @@ def env():
 
 
 # -- API ---------------------------------------------------------------------------------
-
-
-def test_check_env():
-    env = HouseholdEnv(render_mode="ansi")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        warnings.filterwarnings("ignore", message=".*Not able to test alternative render modes")
-        check_env(env, skip_render_check=False)
 
 
 def test_spaces_and_constants():
@@ -487,22 +475,10 @@ def test_ansi_render():
     assert ">" in env.render() and "living room" in env.render()
 
 
-def test_render_none_warns():
-    env = HouseholdEnv()
-    env.reset(seed=0)
-    with pytest.warns(UserWarning):
-        assert env.render() is None
-
-
 # -- registration and hierarchy ----------------------------------------------------------
 
 
-def test_registered_and_capped():
-    assert "CSRL/Household-v0" in gym.registry
-    spec = gym.registry["CSRL/Household-v0"]
-    assert spec.max_episode_steps == 1000
-    importlib.reload(csrl_envs)  # re-importing must not re-register (which would warn)
-    pytest.importorskip("sb3_csrl.wrappers")
+def test_make_passes_its_arguments_and_caps_at_1000_steps():
     from sb3_csrl.hierarchy import Hierarchy
 
     env = gym.make("CSRL/Household-v0", slip=0.2)

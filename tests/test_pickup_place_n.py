@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import warnings
 
 import gymnasium as gym
@@ -10,7 +9,6 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import csrl_envs
 from csrl_envs import ExactModel, PickupPlaceEnv, PickupPlaceNEnv, pickup_place_n_dbn, pickup_place_n_hierarchy
 from csrl_envs.pickup_place import LANDMARK_CELLS, MAP
 from csrl_envs.pickup_place_n import (
@@ -90,7 +88,7 @@ def random_states(n: int, size: int, rng: np.random.Generator) -> np.ndarray:
 # -- API ---------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("n", [1, 2, 3])
+@pytest.mark.parametrize("n", [1, 8])  # the registered 2 and 3: the shared env test (test_envs.py)
 def test_check_env(n):
     env = PickupPlaceNEnv(n, render_mode="ansi")
     with warnings.catch_warnings():
@@ -557,21 +555,7 @@ def test_ansi_render():
     assert "1: G->B held" in text and "2: Y->R delivered" in text and "3: W->M waiting" in text
 
 
-def test_render_none_warns():
-    env = PickupPlaceNEnv(2)
-    env.reset(seed=0)
-    with pytest.warns(UserWarning):
-        assert env.render() is None
-
-
 # -- registration ------------------------------------------------------------------------
-
-
-def test_registered():
-    for env_id in ("CSRL/PickupPlace2-v0", "CSRL/PickupPlaceN-v0"):
-        assert env_id in gym.registry
-        assert gym.registry[env_id].max_episode_steps == 1000
-    importlib.reload(csrl_envs)  # re-importing must not re-register (which would warn)
 
 
 @pytest.mark.parametrize("env_id, kwargs, n", [

@@ -1,14 +1,13 @@
-"""Tests of the render modes of the bundled environments: "ansi", "rgb_array" and "human"."""
+"""What the bundled environments' pictures show ("rgb_array" against the "ansi" map) and the
+SB3 and gymnasium wrappers that use them; every env's render modes and ``check_env`` are in the
+shared env test (``test_envs.py``)."""
 
 from __future__ import annotations
 
-import re
-import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 import sb3_csrl  # noqa: F401  (imported first, as users do: it registers the environments)
 from csrl_envs import HouseholdEnv, PickupPlaceEnv, PickupPlaceNEnv
@@ -16,33 +15,19 @@ from csrl_envs import household as hh
 from csrl_envs import pickup_place as pp
 from csrl_envs.render import DESTINATION, DONE, OBJECT_COLORS, OUTLINE, PENDING, ROBOT, ROBOT_HOLDING, WALL
 
-MODES = ["ansi", "rgb_array", "human"]
-EAST = 2  # the pickup-and-place move east
-HH_FORWARD = 0
-
-# name: (class, constructor kwargs, registered id, a state, a move from it, the rgb shape)
-ENVS = {
-    "PickupPlace": (PickupPlaceEnv, {}, "CSRL/PickupPlace-v0", [41, 0, 0, 1], EAST, (328, 328, 3)),
-    "PickupPlaceN": (
-        PickupPlaceNEnv, {"n_objects": 3}, "CSRL/PickupPlaceN-v0", [41, 0, 0, 1, 2, 0, 3, 4, 0, 5], EAST, (360, 328, 3)
-    ),
-    "Household": (
-        HouseholdEnv, {"slip": 0.0}, "CSRL/Household-v0", [10 * 20 + 4, 1] + [0] * 10, HH_FORWARD, (528, 528, 3)
-    ),
-}
-
-
-ENV_SHAPES = {"CSRL/PickupPlace-v0": (328, 328, 3), "CSRL/Household-v0": (528, 528, 3)}
-
 
 def make(name: str, render_mode: str | None):
-    cls, kwargs, *_ = ENVS[name]
-    return cls(render_mode=render_mode, **kwargs)
+    """One of the bundled envs, made directly (the shared env test, ``test_envs.py``, runs the
+    checks every env must pass; these are what the pictures show)."""
+    if name == "PickupPlace":
+        return PickupPlaceEnv(render_mode=render_mode)
+    if name == "PickupPlaceN":
+        return PickupPlaceNEnv(n_objects=3, render_mode=render_mode)
+    return HouseholdEnv(render_mode=render_mode, slip=0.0)
 
 
-def start(env, name: str):
-    state = ENVS[name][3]
-    return env.reset(seed=0, options={"state": state})[0]
+HOUSEHOLD_STATE = [10 * 20 + 4, 1] + [0] * 10
+ENV_SHAPES = {"CSRL/PickupPlace-v0": (328, 328, 3), "CSRL/Household-v0": (528, 528, 3)}
 
 
 def pp_centre(x: int, y: int) -> tuple[int, int]:
@@ -59,138 +44,6 @@ def colors_in(frame: np.ndarray) -> set[tuple[int, ...]]:
     """The set of colours of a picture."""
     packed = np.unique(frame.reshape(-1, 3).astype(np.int32) @ np.array([1 << 16, 1 << 8, 1], dtype=np.int32))
     return {(int(v) >> 16, (int(v) >> 8) & 255, int(v) & 255) for v in packed}
-
-
-# -- metadata and render-mode checks -----------------------------------------------------
-
-
-@pytest.mark.parametrize("name", ENVS)
-def test_metadata_declares_the_render_modes(name):
-    cls, _, env_id, *_ = ENVS[name]
-    assert cls.metadata["render_modes"] == MODES
-    assert cls.metadata["render_fps"] == 4
-    assert make(name, None).metadata["render_modes"] == MODES
-    env = gym.make(env_id)
-    assert env.metadata["render_modes"] == MODES  # also through the hierarchy wrapper
-    assert env.metadata["render_fps"] == 4
-    env.close()
-
-
-@pytest.mark.parametrize("name", ENVS)
-@pytest.mark.parametrize("mode", ["rgb_array_list", "rgb", "Human", 3])
-def test_unknown_render_mode_raises_value_error_naming_the_modes(name, mode):
-    message = r"render_mode must be one of \['ansi', 'rgb_array', 'human'\] or None, got " + re.escape(repr(mode))
-    with pytest.raises(ValueError, match=message):
-        make(name, mode)
-    env_id = ENVS[name][2]
-    with pytest.raises(ValueError, match=r"\['ansi', 'rgb_array', 'human'\]"):
-        gym.make(env_id, render_mode=mode)
-
-
-@pytest.mark.parametrize("name", ENVS)
-@pytest.mark.parametrize("mode", MODES)
-def test_every_mode_constructs(name, mode):
-    env = make(name, mode)
-    assert env.render_mode == mode
-    env_id = ENVS[name][2]
-    made = gym.make(env_id, render_mode=mode)
-    assert made.render_mode == mode
-    made.close()
-
-
-# -- rgb_array ---------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("name", ENVS)
-def test_rgb_array_after_reset_and_steps(name):
-    env = make(name, "rgb_array")
-    env.reset(seed=0)
-    shape = ENVS[name][5]
-    frame = env.render()
-    assert isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.shape == shape
-    env.action_space.seed(0)
-    for _ in range(5):
-        env.step(env.action_space.sample())
-        frame = env.render()
-        assert isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.shape == shape
-
-
-@pytest.mark.parametrize("name", ENVS)
-def test_rgb_array_changes_when_the_robot_moves(name):
-    env = make(name, "rgb_array")
-    before_obs = start(env, name)
-    before = env.render()
-    after_obs, *_ = env.step(ENVS[name][4])
-    assert after_obs[0] != before_obs[0]  # the robot moved
-    after = env.render()
-    assert not np.array_equal(before, after)
-    np.testing.assert_array_equal(env.render(), after)  # a picture of the state: the same again
-    after[:] = 0  # a returned frame is the caller's own copy
-    np.testing.assert_array_equal(env.render(), env.render())
-    assert env.render().any()
-    env.set_state(before_obs)
-    np.testing.assert_array_equal(env.render(), before)
-
-
-@pytest.mark.parametrize("name", ENVS)
-def test_check_env_passes_for_rgb_array(name):
-    env = make(name, "rgb_array")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        warnings.filterwarnings("ignore", message=".*Not able to test alternative render modes")
-        check_env(env.unwrapped, skip_render_check=False)
-
-
-@pytest.mark.parametrize("name", ENVS)
-def test_check_env_of_the_registered_env_tries_every_mode(name, capsys):
-    env = gym.make(ENVS[name][2], render_mode="rgb_array")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        check_env(env.unwrapped, skip_render_check=False)  # has a spec: re-makes it in every mode
-    env.close()
-    assert "robot (" in capsys.readouterr().out  # the "human" one printed its text picture
-
-
-# -- human and ansi ----------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("name", ENVS)
-def test_human_prints_the_ansi_picture_and_returns_none(name, capsys):
-    human, ansi = make(name, "human"), make(name, "ansi")
-    for env in (human, ansi):
-        start(env, name)
-    capsys.readouterr()
-    assert human.render() is None
-    assert capsys.readouterr().out == ansi.render()
-    for action in [ENVS[name][4], 1, ENVS[name][4]]:  # deterministic actions: the two stay in step
-        human.step(action)
-        ansi.step(action)
-        assert human.render() is None
-        printed = capsys.readouterr().out
-        assert printed == ansi.render()
-        assert "last action" in printed
-
-
-@pytest.mark.parametrize("name", ENVS)
-def test_ansi_after_reset_and_steps(name):
-    env = make(name, "ansi")
-    env.reset(seed=1)
-    assert isinstance(env.render(), str)
-    env.action_space.seed(1)
-    for _ in range(3):
-        env.step(env.action_space.sample())
-        text = env.render()
-        assert isinstance(text, str) and "robot (" in text
-
-
-@pytest.mark.parametrize("name", ENVS)
-def test_human_through_gym_make(name, capsys):
-    env = gym.make(ENVS[name][2], render_mode="human")
-    env.reset(seed=0)
-    capsys.readouterr()
-    assert env.render() is None
-    assert "robot (" in capsys.readouterr().out
-    env.close()
 
 
 # -- what the pickup-and-place pictures show --------------------------------------------
@@ -301,7 +154,7 @@ def hh_centre(row: int, col: int) -> tuple[int, int]:
 
 def test_household_picture_matches_the_ansi_map():
     env = make("Household", "rgb_array")
-    env.reset(seed=0, options={"state": ENVS["Household"][3]})
+    env.reset(seed=0, options={"state": HOUSEHOLD_STATE})
     frame = env.render()
     x, y = hh.cell_xy(env.cell)
     robot_rc = (20 - y, x + 1)
