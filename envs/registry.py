@@ -129,8 +129,14 @@ def _load(entry: str) -> Any:
 # -- how each bundled environment's optimum is computed and checked ------------------------
 
 
-def _pickup_place_gap(model, env: gym.Env) -> float:
-    """Exact, from all 5,600 starts, on the env's exact model."""
+def exact_model_optimum(env: gym.Env) -> float:
+    """The optimal mean return of an env with an ``exact_model()`` (an :class:`~csrl_envs.ExactModel`)."""
+    return env.exact_model().optimal_mean_return()
+
+
+def exact_model_gap(model, env: gym.Env) -> float:
+    """For an env with an ``exact_model()``: exact, from every start state, on that model (all
+    states queried in one batched ``predict``)."""
     exact = env.unwrapped.exact_model()
     table = model.predict(exact.features(np.arange(exact.n_states)), deterministic=True)[0]
     return float(np.mean(exact.optimal_values()[exact.initial_states] - exact.evaluate(table)))
@@ -187,8 +193,8 @@ BUNDLED_ENVS: tuple[BundledEnv, ...] = (
     BundledEnv(
         "CSRL/PickupPlace-v0", "the robot pickup and place (10x10 taxi) of the paper's Fig. 6", "pickup_place",
         PickupPlaceEnv, entry_point="csrl_envs.pickup_place:make_pickup_place",
-        optimum=-1.6361, exact_optimum=lambda env: env.exact_model().optimal_mean_return(),
-        optimality_gap=_pickup_place_gap, learn_steps=20_000,
+        optimum=-1.6361, exact_optimum=exact_model_optimum,
+        optimality_gap=exact_model_gap, learn_steps=20_000,
     ),
     BundledEnv(
         "CSRL/PickupPlace2-v0", "two objects, the robot may hold both (Fig. 7)", "pickup_place_2",

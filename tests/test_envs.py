@@ -137,9 +137,15 @@ def test_declares_the_three_render_modes_and_refuses_others(entry):
     assert entry.make().metadata["render_modes"] == MODES  # also through the wrappers
     for mode in MODES:
         assert entry.make(render_mode=mode).render_mode == mode
+    message = r"render_mode must be one of \['ansi', 'rgb_array', 'human'\] or None, got "
     for bad in ("rgb_array_list", "Human", 3):
-        with pytest.raises(ValueError, match=r"render_mode must be one of \['ansi', 'rgb_array', 'human'\] or None, got " + re.escape(repr(bad))):
-            entry.make(render_mode=bad)
+        with pytest.raises(ValueError, match=message + re.escape(repr(bad))):
+            cls(render_mode=bad, **entry.kwargs)
+    # through gym.make too ("rgb_array_list" gym.make itself turns into a RenderCollection
+    # where the class is the entry point; a non-string it fails on before the env is made)
+    with pytest.raises(ValueError, match=message + "'Human'"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gymnasium's own warning of the unknown mode comes first
+        entry.make(render_mode="Human")
 
 
 @pytest.mark.parametrize("entry", entries(only_ours=True))
