@@ -51,7 +51,8 @@ class BundledEnv:
         test checks the two agree
     :param optimality_gap: ``(model, env) -> float``: the mean shortfall from the optimal return
         of ``model.predict(deterministic=True)``'s policy over the start states (exact where the
-        dynamics allow: 0 means optimal from every start)
+        dynamics allow: 0 means optimal from every start), in the return the model optimizes
+        where the discount changes the optimal policy
     :param gap_tolerance: the shortfall the shared test accepts (0 up to rounding for a
         deterministic env; a sampled mean for a stochastic one)
     :param learn_steps: the steps after which CSRL (its defaults, seed 0) is optimal
@@ -143,11 +144,14 @@ def exact_model_gap(model, env: gym.Env) -> float:
 
 
 def _pickup_place_n_gap(model, env: gym.Env) -> float:
-    """Exact, from 500 sampled starts, on the exact dynamics (:func:`~csrl_envs.pickup_place_n.transition`)."""
+    """Exact, from 500 sampled starts, on the exact dynamics (:func:`~csrl_envs.pickup_place_n.transition`),
+    in the model's own objective: its ``gamma``-discounted return. (With two or more objects
+    the discount can prefer another tour: at gamma 0.99, 7.6% of two-object starts and 16% of
+    three-object ones have a discounted optimum that is not the shortest tour.)"""
     from sb3_csrl.benchmark.metrics import policy_gaps
 
     starts = sample_start_states(env.unwrapped.n_objects, 500, rng=0)
-    return float(np.mean(policy_gaps(model, starts)))
+    return float(np.mean(policy_gaps(model, starts, gamma=model.gamma)))
 
 
 def _household_gap(model, env: gym.Env, episodes: int = 200) -> float:
@@ -200,7 +204,7 @@ BUNDLED_ENVS: tuple[BundledEnv, ...] = (
         "CSRL/PickupPlace2-v0", "two objects, the robot may hold both (Fig. 7)", "pickup_place_2",
         PickupPlaceNEnv, entry_point="csrl_envs.pickup_place_n:make_pickup_place_2",
         optimum=3.9121, exact_optimum=lambda env: pickup_place_n_optimal_mean(2)[0],
-        optimality_gap=_pickup_place_n_gap, learn_steps=40_000, slow=True,
+        optimality_gap=_pickup_place_n_gap, learn_steps=20_000, slow=True,
         goal_states=((41, 0, 2, 1, 2, 2, 3),),
     ),
     BundledEnv(
@@ -208,7 +212,7 @@ BUNDLED_ENVS: tuple[BundledEnv, ...] = (
         PickupPlaceNEnv, entry_point="csrl_envs.pickup_place_n:make_pickup_place_n",
         optimum=13.51, optimum_text="exact per state; its mean sampled for k > 2",
         exact_optimum=lambda env: pickup_place_n_optimal_mean(env.n_objects)[0],  # k = 3: 10,000 samples
-        optimality_gap=_pickup_place_n_gap, learn_steps=100_000, slow=True,
+        optimality_gap=_pickup_place_n_gap, learn_steps=50_000, slow=True,
         goal_states=((41, 0, 2, 1, 2, 2, 3, 4, 2, 5),), observation_text="`1 + 3k` features, `4 + 2k`",
     ),
     BundledEnv(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
@@ -39,3 +41,15 @@ def continue_on_a_fresh_env(model, env_id: str, steps: int, seed: int = 11):
     model.set_env(venv)
     model.learn(steps, reset_num_timesteps=False)
     return venv.env_method("get_episode_rewards")
+
+
+@functools.lru_cache(maxsize=None)
+def trained_csrl(env_id: str, steps: int, seed: int = 0):
+    """CSRL with its defaults trained ``steps`` steps on a bundled env, made as its registry
+    entry makes it (``Taxi-v4``: with the README's hierarchy). Memoized per test process, so
+    tests that only query the model (``predict`` is pure) share one run; a test that trains
+    further or changes the model must train its own."""
+    from csrl_envs import bundled_env
+    from sb3_csrl import CSRL
+
+    return CSRL(bundled_env(env_id).make(), seed=seed).learn(steps)

@@ -187,3 +187,14 @@ def test_the_readme_lists_every_suite():
     listed = [line.split("`")[1] for line in table.splitlines()[2:]]
     assert sorted(listed) == sorted(SUITES), "README.md's table of suites and sb3_csrl.benchmark.suites.SUITES differ"
 
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 8, 10, 17])
+def test_the_iqm_is_rliable_s_bit_for_bit(n):
+    from rliable import metrics
+
+    from sb3_csrl.benchmark.report import iqm
+
+    scores = np.random.default_rng(n).normal(size=(n, 1)) * 1000
+    scores[0] = scores[-1]  # ties too
+    assert iqm(scores) == metrics.aggregate_iqm(scores)
+

@@ -11,6 +11,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import sb3_csrl  # noqa: F401  (registers the environments)
+from conftest import trained_csrl
 from csrl_envs.pickup_place import PUTDOWN, pickup_place_exact_model
 from sb3_csrl import CSRL, HierarchyError, TabularPolicy
 from sb3_csrl.benchmark.metrics import is_optimal
@@ -76,9 +77,9 @@ def test_more_than_one_env_is_refused():
 
 
 def test_reaches_the_optimal_policy_on_pickup_place():
+    """The exploring policy (the shared env test checks the deployment one on the same run)."""
     exact = pickup_place_exact_model()
-    model = CSRL(ENV_ID, seed=0).learn(20_000)
-    assert is_optimal(model, exact, exact.optimal_values())
+    assert is_optimal(trained_csrl(ENV_ID, 20_000), exact, exact.optimal_values())
 
 
 def test_terminal_observation_is_the_true_last_state():

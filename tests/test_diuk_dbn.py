@@ -116,13 +116,14 @@ class _StopWhenOptimal(BaseCallback):
 def _steps_to_optimal(dbn, seed: int, budget: int) -> tuple[int | None, FactoredRMAX]:
     exact = pickup_place_exact_model()
     model = FactoredRMAX(ENV_ID, dbn=dbn, seed=seed)  # m=1: the defaults
-    optimality = OptimalityCallback(exact)
+    optimality = OptimalityCallback(exact, compare_at=(), deployed=False)  # the exploring policy's steps
     model.learn(budget, callback=CallbackList([optimality, _StopWhenOptimal(optimality)]))
     return optimality.steps_to_optimal, model
 
 
 def test_factored_rmax_with_it_learns_the_optimal_policy():
-    """About 7 s (two runs, stopped once optimal), so not marked slow."""
+    """Two runs, stopped once the exploring policy is optimal (the deployment policy's check,
+    which the benchmark also makes, would cost most of the time)."""
     steps, model = _steps_to_optimal(diuk_dbn(), seed=0, budget=60_000)
     assert steps is not None
     exact = model.env.envs[0].unwrapped.exact_model()

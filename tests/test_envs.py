@@ -25,6 +25,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import csrl_envs
+from conftest import trained_csrl
 from csrl_envs.registry import BUNDLED_ENVS, README_LINKS, BundledEnv, env_table, readme_table
 import sb3_csrl
 from sb3_csrl import CSRL, RMAXQ, FactoredEpsilonGreedy, FactoredRMAX, HierarchyError
@@ -239,8 +240,7 @@ def test_predict_is_total_on_every_state(entry, name):
 def test_csrl_learns_the_optimum(entry):
     """With its defaults (seed 0) after the entry's ``learn_steps``: the deployment policy's
     shortfall from the optimum over the start states (exact where the dynamics allow)."""
-    env = entry.make()
-    model = CSRL(env, seed=0).learn(entry.learn_steps)
+    model = trained_csrl(entry.id, entry.learn_steps)  # shared with the tests that query the same run
     assert entry.optimality_gap(model, entry.make()) <= entry.gap_tolerance
 
 

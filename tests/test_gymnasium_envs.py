@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from conftest import trained_csrl
 from csrl_envs import TabularMDP
 from sb3_csrl import CSRL, Hierarchy, HierarchyWrapper, Task
 
@@ -33,7 +34,8 @@ def test_taxi_start_value_is_optimal():
     from test_taxi import decode_taxi, make_taxi
 
     env = make_taxi()
-    model = CSRL(env, gamma=GAMMA, seed=0).learn(15_000)
+    model = trained_csrl("Taxi-v4", 15_000)  # gamma 0.99, the default; the packaged wrapper is this hierarchy (test_taxi.py)
+    assert model.gamma == GAMMA
     achieved, optimal = greedy_start_value(model, env, decode_taxi)
     assert achieved == pytest.approx(optimal, abs=1e-6)
 

@@ -380,7 +380,7 @@ model.learn(int(sys.argv[3]), callback=CheckpointCallback(save_freq=1000, save_p
 """
 
 
-@pytest.mark.parametrize("cls", [CSRL, FactoredRMAX, RMAXQ])
+@pytest.mark.parametrize("cls", [CSRL, FactoredRMAX, pytest.param(RMAXQ, marks=pytest.mark.slow)])  # RMAXQ's: 15 s
 def test_a_checkpoint_of_a_killed_run_resumes_as_documented(tmp_path, cls):
     """What README promises: a checkpoint of step t holds the learner of the uninterrupted run
     at step t (counts, values, generator); loading it and learning on starts a new episode,

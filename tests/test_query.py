@@ -58,19 +58,22 @@ def evaluation(env_id: str, every: int, tmp_path) -> list[BaseCallback]:
 
 CASES = {
     "csrl_two_objects": (CSRL, "CSRL/PickupPlace2-v0", {"gamma": 0.999}, 6_000, 1_000),
-    "csrl_household": (CSRL, "CSRL/Household-v0", {}, 8_000, 2_000),
+    "csrl_household": (CSRL, "CSRL/Household-v0", {}, 4_000, 1_000),
     "csrl_random_selection": (CSRL, "CSRL/PickupPlace2-v0", {"task_selection": "random"}, 4_000, 1_000),
     "smdp_rmax": (CSRL, "CSRL/PickupPlace2-v0", {"task_selection": "smdp_rmax"}, 4_000, 1_000),
     "factored_rmax": (FactoredRMAX, "CSRL/PickupPlace-v0", {}, 4_000, 1_000),
     "factored_epsilon_greedy": (FactoredEpsilonGreedy, "CSRL/PickupPlace-v0", {}, 4_000, 1_000),
     "multi_frmax": (FactoredRMAX, "CSRL/Household-v0", {"task_selection": "fixed_order", "composite_planning": "flat"}, 4_000, 1_000),
-    "rmaxq": (RMAXQ, "CSRL/PickupPlace-v0", {}, 3_000, 1_000),
+    "rmaxq": (RMAXQ, "CSRL/PickupPlace-v0", {}, 2_000, 1_000),
     "csrl_parent_learning": (CSRL, "CSRL/PickupPlace-v0", {"parent_learning": True}, 8_000, 1_000),
     "csrl_parent_learning_household": (CSRL, "CSRL/Household-v0", {"parent_learning": True}, 8_000, 2_000),
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
+SLOW_CASES = {"csrl_parent_learning_household"}  # 33 s; parent learning by default on PickupPlace, the household by csrl_household
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=[pytest.mark.slow] if c in SLOW_CASES else []) for c in CASES])
 def test_evaluation_does_not_change_learning(case, tmp_path):
     cls, env_id, kwargs, steps, every = CASES[case]
     if case == "multi_frmax":

@@ -233,7 +233,9 @@ def taxi_greedy_is_optimal(model: RMAXQ) -> bool:
     return len(alive) == 0 and np.allclose(returns, values[starts])
 
 
-@pytest.mark.parametrize(("state_abstraction", "early", "late"), [(True, 1_000, 4_000), (False, 4_000, 15_000)])
+@pytest.mark.parametrize(("state_abstraction", "early", "late"), [
+    (True, 1_000, 4_000), pytest.param(False, 4_000, 15_000, marks=pytest.mark.slow),  # over full states: 11 s
+])  # fmt: skip
 def test_learns_the_optimal_taxi_policy(state_abstraction, early, late):
     """With Dietterich's abstraction (the default) R-MAXQ is optimal sooner: it learns the moves
     once for every passenger and destination."""
@@ -244,6 +246,7 @@ def test_learns_the_optimal_taxi_policy(state_abstraction, early, late):
     assert taxi_greedy_is_optimal(model)
 
 
+@pytest.mark.slow  # 23 s; by default R-MAXQ reaching the pickup-and-place optimum is test_goal_directed.py's (m=1, pseudo-rewards)
 def test_learns_the_optimal_pickup_place_policy_with_state_abstraction():
     """The paper's R-MAXQ: each task over its relevant features (about 2,000 parent-action pairs
     to explore m = 5 times instead of 56,000)."""

@@ -4,7 +4,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from sb3_csrl import CSRL, Fragment, Hierarchy, HierarchyError, HierarchyWrapper, Task
+from conftest import trained_csrl
+from sb3_csrl import Fragment, Hierarchy, HierarchyError, HierarchyWrapper, Task
 
 # --- user code, as in the README --------------------------------------------------------
 
@@ -76,7 +77,9 @@ def test_discrete_taxi_without_decoder_is_refused():
 
 
 def test_csrl_learns_the_optimal_taxi_policy():
-    model = CSRL(make_taxi(), seed=0).learn(15_000)
+    """The exploring policy from every start; the run (the packaged wrapper, which is this
+    hierarchy: test below) is shared with the tests that check the deployment policy."""
+    model = trained_csrl("Taxi-v4", 15_000)
     nxt, rew, term = taxi_tables()
     starts = np.flatnonzero(gym.make("Taxi-v4").unwrapped.initial_state_distrib > 0)
     features = np.array([decode_taxi(s) for s in range(500)])

@@ -60,11 +60,15 @@ class OptimalityCallback(BaseCallback):
     deployment policy (``steps_to_optimal_deployed``) are optimal from every start state
     (checked every ``check_every`` steps, every ``10 * check_every`` after ``200 * check_every``;
     the checks' own time is kept in ``check_time``), and both policies' exact returns at the
-    steps ``compare_at``."""
+    steps ``compare_at``. ``deployed=False`` checks the exploring policy alone (the deployment
+    policy's check rebuilds its planner each time: most of the checks' cost)."""
 
-    def __init__(self, exact: ExactModel, check_every: int = 100, compare_at: tuple[int, ...] = (5_000,)) -> None:
+    def __init__(
+        self, exact: ExactModel, check_every: int = 100, compare_at: tuple[int, ...] = (5_000,), deployed: bool = True
+    ) -> None:
         super().__init__()
         self.exact = exact
+        self.deployed = deployed
         self.optimal = exact.optimal_values()
         self.check_every = check_every
         self.compare_at = compare_at
@@ -89,11 +93,12 @@ class OptimalityCallback(BaseCallback):
             self.compared[self.num_timesteps] = self.compare()
             self.check_time += time.perf_counter() - start
         every = self.check_every if self.num_timesteps <= 200 * self.check_every else 10 * self.check_every  # coarser late
-        if self.num_timesteps % every == 0 and None in (self.steps_to_optimal, self.steps_to_optimal_deployed):
+        wanted = (self.steps_to_optimal, self.steps_to_optimal_deployed) if self.deployed else (self.steps_to_optimal,)
+        if self.num_timesteps % every == 0 and None in wanted:
             start = time.perf_counter()
             if self.steps_to_optimal is None and is_optimal(self.model, self.exact, self.optimal):
                 self.steps_to_optimal = self.num_timesteps
-            if self.steps_to_optimal_deployed is None and is_optimal(self.model, self.exact, self.optimal, deterministic=True):
+            if self.deployed and self.steps_to_optimal_deployed is None and is_optimal(self.model, self.exact, self.optimal, deterministic=True):
                 self.steps_to_optimal_deployed = self.num_timesteps
             self.check_time += time.perf_counter() - start
         return True

@@ -97,6 +97,17 @@ def run_table(results: list[dict[str, Any]], envs: dict[str, EnvInfo]):
     return pd.DataFrame([run_row(r, envs[r["spec"]["env"]]) for r in results])
 
 
+def iqm(scores: np.ndarray) -> float:
+    """The interquartile (25% trimmed) mean of all ``scores``: rliable's ``aggregate_iqm``
+    (``scipy.stats.trim_mean(scores, 0.25, axis=None)``) computed the same way, bit for bit,
+    without scipy's per-call array-API dispatch, which the bootstrap pays once per resample
+    (about 0.5 ms each: 7 of a small benchmark run's 20 s)."""
+    flat = np.asarray(scores, dtype=np.float64).reshape(-1)
+    low = int(0.25 * flat.size)
+    high = flat.size - low
+    return float(np.mean(np.partition(flat, (low, high - 1))[low:high]))
+
+
 def interval(values: np.ndarray, statistic: str = "iqm", reps: int = 2000) -> tuple[float, float, float]:
     """(point, low, high): rliable's interquartile mean (or mean) over runs with its 95%
     stratified bootstrap interval."""
@@ -104,7 +115,7 @@ def interval(values: np.ndarray, statistic: str = "iqm", reps: int = 2000) -> tu
     from rliable import metrics
 
     values = np.asarray(values, dtype=np.float64).reshape(-1, 1)
-    aggregate = metrics.aggregate_iqm if statistic == "iqm" else metrics.aggregate_mean
+    aggregate = iqm if statistic == "iqm" else metrics.aggregate_mean
     if len(values) < 2:
         return float(values.mean()), float("nan"), float("nan")
     point, ci = rly.get_interval_estimates({"x": values}, lambda x: np.array([aggregate(x)]), reps=reps)
