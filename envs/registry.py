@@ -24,6 +24,9 @@ import numpy as np
 
 from .exact import TabularMDP
 from .household import HouseholdEnv
+from .minigrid import MiniGridDoorKeyEnv
+from .minigrid import exact_optimum as minigrid_doorkey_optimum
+from .minigrid import optimality_gap as minigrid_doorkey_gap
 from .pickup_place import PickupPlaceEnv
 from .pickup_place_n import PickupPlaceNEnv, optimal_mean_return as pickup_place_n_optimal_mean, sample_start_states
 
@@ -221,6 +224,13 @@ BUNDLED_ENVS: tuple[BundledEnv, ...] = (
         optimum=238.53, exact_optimum=lambda env: env.optimal_mean_return(),
         optimality_gap=_household_gap, gap_tolerance=0.05 * 238.53, learn_steps=60_000, slow=True,
         goal_states=((204, 1, *[1] * 10),),
+    ),
+    BundledEnv(
+        "CSRL/MiniGrid-DoorKey-5x5-v0",
+        "MiniGrid's DoorKey, a new layout every reset, as symbolic features: get the key, open the door, reach the goal",
+        "minigrid_doorkey", MiniGridDoorKeyEnv, kwargs={"size": 5}, max_episode_steps=250,
+        optimum=0.9646, exact_optimum=lambda env: minigrid_doorkey_optimum(env.size),
+        optimality_gap=minigrid_doorkey_gap, learn_steps=1_000, goal_states=((13, 1, 0, 25, 7),),
     ),
     BundledEnv(
         "Taxi-v4", "gymnasium's taxi with the README's Get/Put hierarchy and its DBN (`csrl_envs.taxi.TaxiFeatures` for R-MAXQ)", "taxi",
