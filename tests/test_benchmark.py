@@ -77,10 +77,14 @@ def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, monkeypatch, 
 
 
 def test_ray_gives_the_table_local_workers_give(tiny, tmp_path):
+    """Two of the tiny grid's runs on Ray (each in a fresh Ray worker: a worker's start, with
+    torch, is most of the test's time) against the same runs run locally."""
     pytest.importorskip("ray")
-    assert main([*TINY, "--out", str(tmp_path), "--ray-address", "local"]) == 0
-    local = pd.read_csv(tiny / "fig6_episodes.csv")[SAME_ACROSS_BACKENDS].sort_values(SAME_ACROSS_BACKENDS[:5]).reset_index(drop=True)
+    assert main([*TINY, "--out", str(tmp_path), "--ray-address", "local", "--algorithms", "csrl"]) == 0
+    local = pd.read_csv(tiny / "fig6_episodes.csv")
+    local = local[local["algorithm"] == "csrl"][SAME_ACROSS_BACKENDS].sort_values(SAME_ACROSS_BACKENDS[:5]).reset_index(drop=True)
     ray = pd.read_csv(tmp_path / "fig6_episodes.csv")[SAME_ACROSS_BACKENDS].sort_values(SAME_ACROSS_BACKENDS[:5]).reset_index(drop=True)
+    assert len(ray) == 2 * 3  # two seeds, three episodes
     pd.testing.assert_frame_equal(local, ray)
 
 

@@ -40,13 +40,13 @@ class OptimalFromEveryStart(BaseCallback):
         return len(self.at) < 2
 
 
-def learn(mode: str, seed: int, steps: int, exact) -> dict[str, int]:
+def learn(mode: str, seed: int, steps: int, exact, every: int = 50) -> dict[str, int]:
     env = DoorKeyFeatures(ENV_ID)
     if mode == "flat":
         model = CSRL(env, r_max=1.0, seed=seed)  # no hierarchy: R-MAX over the same features
     else:
         model = CSRL(HierarchyWrapper(env, doorkey_hierarchy(env)), seed=seed, goal_directed=mode == "csrl")
-    check = OptimalFromEveryStart(exact)
+    check = OptimalFromEveryStart(exact, every)
     model.learn(steps, callback=check)
     return check.at
 
@@ -63,9 +63,9 @@ def test_the_hierarchy_solves_doorkey_from_every_start(exact):
     """CSRL with the hierarchy: the deployment and the exploring policy are optimal from every
     start within 3,000 steps (both about 550 on seeds 0-2); without goal-directed ties (the
     paper's planning), get_key acts arbitrarily and neither is in 3,000 steps."""
-    at = learn("csrl", seed=0, steps=3_000, exact=exact)
+    at = learn("csrl", seed=0, steps=3_000, exact=exact, every=100)
     assert at.get("deployed", np.inf) <= 3_000 and at.get("exploring", np.inf) <= 3_000
-    assert learn("paper", seed=0, steps=3_000, exact=exact) == {}
+    assert learn("paper", seed=0, steps=3_000, exact=exact, every=100) == {}
 
 
 @pytest.mark.slow

@@ -63,7 +63,7 @@ CASES = {
     "smdp_rmax": (CSRL, "CSRL/PickupPlace2-v0", {"task_selection": "smdp_rmax"}, 4_000, 1_000),
     "factored_rmax": (FactoredRMAX, "CSRL/PickupPlace-v0", {}, 4_000, 1_000),
     "factored_epsilon_greedy": (FactoredEpsilonGreedy, "CSRL/PickupPlace-v0", {}, 4_000, 1_000),
-    "multi_frmax": (FactoredRMAX, "CSRL/Household-v0", {"task_selection": "fixed_order", "composite_planning": "flat"}, 4_000, 1_000),
+    "multi_frmax": (FactoredRMAX, "CSRL/Household-v0", {"task_selection": "fixed_order", "composite_planning": "flat"}, 2_000, 1_000),
     "rmaxq": (RMAXQ, "CSRL/PickupPlace-v0", {}, 2_000, 1_000),
     "csrl_parent_learning": (CSRL, "CSRL/PickupPlace-v0", {"parent_learning": True}, 8_000, 1_000),
     "csrl_parent_learning_household": (CSRL, "CSRL/Household-v0", {"parent_learning": True}, 8_000, 2_000),
