@@ -178,6 +178,16 @@ class TabularMDP:
         policy = np.asarray(policy, dtype=np.int64)
         return np.linalg.solve(np.eye(len(rows)) - gamma * self.go_on[rows, policy], self.reward[rows, policy])
 
+    def finite_horizon_values(self, horizon: int, policy: np.ndarray | None = None) -> np.ndarray:
+        """Undiscounted ``horizon``-step values ``float64[S]``: optimal, or of a deterministic
+        ``policy`` ``int[S]`` (a toy-text env's time limit as the horizon)."""
+        values = np.zeros(self.reward.shape[0])
+        rows = np.arange(len(values))
+        for _ in range(int(horizon)):
+            q = self.reward + self.go_on @ values
+            values = q.max(axis=1) if policy is None else q[rows, policy]
+        return values
+
     def start_value(self, values: np.ndarray) -> float:
         """The expected value of ``values`` under the start distribution."""
         return float(self.initial @ values)

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .render import RENDER_MODES, check_render_mode
+from .render import RENDER_MODES, _warn_no_render_mode, check_render_mode
 
 #: The MiniGrid actions the hierarchies use, by name, and MiniGrid's id of each. ``drop`` and
 #: ``done`` are left out: without drop a key lies where MiniGrid put it or is carried.
@@ -177,7 +177,7 @@ class MiniGridDoorKeyEnv(gym.Env):
         """MiniGrid's own frame (``"rgb_array"``), its text grid (``"ansi"``), or that text
         printed (``"human"``, no window); ``None`` with gymnasium's warning without a mode."""
         if self.render_mode is None:
-            gym.logger.warn("You are calling render method without specifying any render mode.")
+            _warn_no_render_mode(self)
             return None
         if self.render_mode == "rgb_array":
             return self.env.render()
@@ -205,17 +205,8 @@ class MiniGridDoorKeyEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         base, layout = self.base, self.layout
         door = base.grid.get(*layout.door)
-        key = self.carried if base.carrying is not None else self._key_cell()
+        key = self.carried if base.carrying is not None else self.cell(layout.key)  # without drop it lies where it was put
         return np.array([self.cell(base.agent_pos), int(base.agent_dir), door_state(door), key, self.cell(layout.door)], dtype=np.int64)
-
-    def _key_cell(self) -> int:
-        grid = self.base.grid
-        for x in range(self.width):
-            for y in range(self.height):
-                obj = grid.get(x, y)
-                if obj is not None and obj.type == "key":
-                    return self.cell((x, y))
-        raise AssertionError("the key is neither carried nor on the grid")  # drop is not an action
 
     def set_state(self, state: Any) -> bool:
         """Put the real env, in the current layout, in a symbolic state; False where it cannot

@@ -174,26 +174,16 @@ def _taxi_mdp(env: gym.Env) -> tuple[TabularMDP, np.ndarray]:
     return mdp, np.array([decode_taxi(s) for s in range(env.unwrapped.observation_space.n)])
 
 
-def _finite_horizon_values(mdp: TabularMDP, horizon: int, policy: np.ndarray | None = None) -> np.ndarray:
-    """Undiscounted ``horizon``-step values: optimal, or of a deterministic ``policy``."""
-    values = np.zeros(mdp.reward.shape[0])
-    rows = np.arange(len(values))
-    for _ in range(horizon):
-        q = mdp.reward + mdp.go_on @ values
-        values = q.max(axis=1) if policy is None else q[rows, policy]
-    return values
-
-
 def _taxi_optimum(env: gym.Env) -> float:
     mdp, _ = _taxi_mdp(env)
-    return mdp.start_value(_finite_horizon_values(mdp, 200))
+    return mdp.start_value(mdp.finite_horizon_values(200))
 
 
 def _taxi_gap(model, env: gym.Env) -> float:
     """Exact, from the start distribution, on Taxi's true model (``env.unwrapped.P``)."""
     mdp, features = _taxi_mdp(env)
     policy = model.predict(features, deterministic=True)[0]
-    return mdp.start_value(_finite_horizon_values(mdp, 200)) - mdp.start_value(_finite_horizon_values(mdp, 200, policy))
+    return mdp.start_value(mdp.finite_horizon_values(200)) - mdp.start_value(mdp.finite_horizon_values(200, policy))
 
 
 BUNDLED_ENVS: tuple[BundledEnv, ...] = (

@@ -164,10 +164,7 @@ def _toy_text_info(env: Env) -> EnvInfo:
 
     made = gym.make(env.env_id)
     mdp = TabularMDP.from_toy_text(made)
-    values = np.zeros(mdp.reward.shape[0])
-    for _ in range(made.spec.max_episode_steps or 1000):
-        values = (mdp.reward + mdp.go_on @ values).max(axis=1)
-    return EnvInfo(env.label, mdp.start_value(values), _random(env))
+    return EnvInfo(env.label, mdp.start_value(mdp.finite_horizon_values(made.spec.max_episode_steps or 1000)), _random(env))
 
 
 def _by_env(env: Env) -> EnvInfo:
