@@ -690,8 +690,10 @@ class NodeModel:
         self.known = np.zeros((S, A), dtype=bool)
         self.values = np.where(self.terminal, self.goal_value, v_max)
         self.reach = np.where(self.terminal, 1.0, self.reach_unknown)  # E[gamma^T] of reaching the goal
-        self._dirty = np.zeros((len(self.actions), self.n_states), dtype=bool)  # rows to re-assemble
+        self._pending: list[list[np.ndarray]] = [[] for _ in self.actions]  # per local action: rows to re-assemble
         self._has_dirty = False
+        # (factor key or "reward", local action) -> (source, states sorted by parent value, those values)
+        self._inverse: dict[tuple[Any, int], tuple[Any, np.ndarray, np.ndarray]] = {}
         self.version = 0  # bumped by every re-plan, so caches of this node's policy can tell
         self._planned_copy: tuple[tuple[int, int], NodeModel] | None = None  # see planned()
         self._reset_links()
@@ -738,21 +740,40 @@ class NodeModel:
         the node rows that read it (the default-action model is shared: several actions)."""
         source = self.model.sources[key]
         for j, index in self._uses.get(key, ()):
-            self._dirty[j] |= source.project(index) == parent
-            self._has_dirty = True
+            self._mark(j, self._rows_reading((key, j), source, index, parent))
 
     def factor_replaced(self, key: tuple[int, int]) -> None:
         """Planning reads another parent subset for ``key``: mark every row that reads it."""
         for j, _ in self._uses.get(key, ()):
-            self._dirty[j] = True
-            self._has_dirty = True
+            self._mark(j, np.arange(self.n_states, dtype=np.int64))
 
     def reward_changed(self, action: int, parent: int) -> None:
         """A reward row changed: mark the node rows of that action that read it."""
         j = self.action_slot.get(action)
         if j is not None:
-            self._dirty[j] |= self.reward_index[j] == parent
+            self._mark(j, self._rows_reading(("reward", j), None, self.reward_index[j], parent))
+
+    def _rows_reading(self, use: tuple[Any, int], source: Any, index: np.ndarray, parent: int) -> np.ndarray:
+        """The node states (ascending) whose parent value, ``index`` as ``source`` projects it, is
+        ``parent``: an inverted index sorted once per source, so marking costs the rows marked,
+        not a scan of every state (MiniGrid's nodes have millions)."""
+        entry = self._inverse.get(use)
+        if entry is None or entry[0] is not source:
+            values = index if source is None else source.project(index)
+            order = np.argsort(values, kind="stable")
+            entry = self._inverse[use] = (source, order, values[order])
+        lo, hi = entry[2].searchsorted((parent, parent + 1))  # integer values: == parent is [parent, parent + 1)
+        return entry[1][lo:hi]
+
+    def _mark(self, j: int, states: np.ndarray) -> None:
+        if len(states):
+            self._pending[j].append(states)
             self._has_dirty = True
+
+    def _pending_states(self, j: int) -> np.ndarray:
+        """The states marked for local action ``j``, ascending, each once."""
+        rows = self._pending[j]
+        return rows[0] if len(rows) == 1 else np.unique(np.concatenate(rows)) if rows else np.empty(0, dtype=np.int64)
 
     @property
     def dirty(self) -> bool:
@@ -761,14 +782,15 @@ class NodeModel:
 
     def pending_rows(self) -> np.ndarray:
         """(local action, state) pairs [n, 2] marked for re-assembly at the next plan."""
-        return np.argwhere(self._dirty).astype(np.int64).reshape(-1, 2)
+        out = [np.column_stack([np.full(len(st), j, dtype=np.int64), st]) for j in range(len(self.actions)) if len(st := self._pending_states(j))]
+        return np.concatenate(out).astype(np.int64) if out else np.empty((0, 2), dtype=np.int64)
 
     def mark_pending(self, rows: np.ndarray) -> None:
         """Mark (local action, state) pairs [n, 2] for re-assembly (a loaded node continues
         with the pending changes of the saved one)."""
         rows = np.asarray(rows, dtype=np.int64).reshape(-1, 2)
-        self._dirty[rows[:, 0], rows[:, 1]] = True
-        self._has_dirty = self._has_dirty or len(rows) > 0
+        for j in np.unique(rows[:, 0]).tolist():
+            self._mark(j, np.unique(rows[rows[:, 0] == j, 1]))
 
     # -- assembly (Theorem 1) and planning -----------------------------------------------------
 
@@ -842,11 +864,11 @@ class NodeModel:
         start = time.perf_counter()
         seeds = []
         for j in range(len(self.actions)):
-            states = np.flatnonzero(self._dirty[j])
+            states = self._pending_states(j)
             if len(states):
                 self._assemble(j, states)
                 seeds.append(states)
-        self._dirty[:] = False
+        self._pending = [[] for _ in self.actions]
         self._has_dirty = False
         self._planned_copy = None
         if seeds:
@@ -860,7 +882,7 @@ class NodeModel:
         everything = np.arange(self.n_states, dtype=np.int64)
         for j in range(len(self.actions)):
             self._assemble(j, everything)
-        self._dirty[:] = False
+        self._pending = [[] for _ in self.actions]
         self._has_dirty = False
         self._planned_copy = None
         self._solve(everything)
@@ -902,8 +924,9 @@ class NodeModel:
         if self._planned_copy is not None and self._planned_copy[0] == key:
             return self._planned_copy[1]
         view = copy.copy(self)
-        for name in ("nxt", "prob", "reward", "known", "values", "reach", "_dirty"):
+        for name in ("nxt", "prob", "reward", "known", "values", "reach"):
             setattr(view, name, getattr(self, name).copy())
+        view._pending = [list(rows) for rows in self._pending]
         view.links = planning.Predecessors(*(array.copy() for array in self.links))
         view._planned_copy = None
         view.plan()

@@ -691,7 +691,8 @@ def test_notification_marks_matching_states(shared_default, action):
         assert node.dirty, name
         j = node.action_slot[a]
         # the rows marked for re-assembly, per local action
-        pending = {jj: frozenset(np.flatnonzero(node._dirty[jj]).tolist()) for jj in range(len(node.actions))}
+        rows = node.pending_rows()
+        pending = {jj: frozenset(rows[rows[:, 0] == jj, 1].tolist()) for jj in range(len(node.actions))}
         pending = {jj: st for jj, st in pending.items() if st}
         # every factor (k, factor_action(k, a)) of (s, a) changed; the node rows that read one
         # are (b, states agreeing with s on Par(C_k, b)) for every local action b using that
