@@ -24,9 +24,9 @@ import numpy as np
 
 from .exact import TabularMDP
 from .household import HouseholdEnv
-from .minigrid import MiniGridDoorKeyEnv
-from .minigrid import exact_optimum as minigrid_doorkey_optimum
-from .minigrid import optimality_gap as minigrid_doorkey_gap
+from .minigrid import MiniGridDoorKeyEnv, MiniGridEmptyEnv, MiniGridKeyCorridorEnv, MiniGridRedBlueDoorsEnv, MiniGridUnlockEnv
+from .minigrid import exact_optimum as minigrid_optimum
+from .minigrid import optimality_gap as minigrid_gap
 from .pickup_place import PickupPlaceEnv
 from .pickup_place_n import PickupPlaceNEnv, optimal_mean_return as pickup_place_n_optimal_mean, sample_start_states
 
@@ -60,6 +60,8 @@ class BundledEnv:
         deterministic env; a sampled mean for a stochastic one)
     :param learn_steps: the steps after which CSRL (its defaults, seed 0) is optimal
     :param slow: learning to the optimum takes long: that test runs under ``-m slow``
+    :param slow_predict: every algorithm's ``predict`` on it takes long (DoorKey-8x8: tasks of
+        575,424 states, built by each algorithm): that test runs under ``-m slow``
     :param goal_states: terminal feature vectors, on which ``predict`` must answer too (where
         the observation space is too large for the shared test to try every vector)
     :param observation_text: the tables' observation column instead of the space itself
@@ -78,6 +80,7 @@ class BundledEnv:
     kwargs: dict[str, Any] = field(default_factory=dict)
     wrappers: tuple[str, str] | None = None
     gap_tolerance: float = 1e-9
+    slow_predict: bool = False
     learn_steps: int = 20_000
     slow: bool = False
     goal_states: tuple[tuple[int, ...], ...] = ()
@@ -219,8 +222,46 @@ BUNDLED_ENVS: tuple[BundledEnv, ...] = (
         "CSRL/MiniGrid-DoorKey-5x5-v0",
         "MiniGrid's DoorKey, a new layout every reset, as symbolic features: get the key, open the door, reach the goal",
         "minigrid_doorkey", MiniGridDoorKeyEnv, kwargs={"size": 5}, max_episode_steps=250,
-        optimum=0.9646, exact_optimum=lambda env: minigrid_doorkey_optimum(env.size),
-        optimality_gap=minigrid_doorkey_gap, learn_steps=1_000, goal_states=((13, 1, 0, 25, 7),),
+        optimum=0.9646, exact_optimum=minigrid_optimum,
+        optimality_gap=minigrid_gap, learn_steps=1_000, goal_states=((8, 1, 0, 9, 1),),
+    ),
+    BundledEnv(
+        "CSRL/MiniGrid-DoorKey-6x6-v0", "DoorKey-6x6: 36 layouts", "minigrid_doorkey_6x6",
+        MiniGridDoorKeyEnv, kwargs={"size": 6}, max_episode_steps=360, optimum=0.9692, exact_optimum=minigrid_optimum,
+        optimality_gap=minigrid_gap, learn_steps=30_000, slow=True, goal_states=((15, 1, 0, 16, 2),),
+        gap_tolerance=0.0005,  # one layout's starts take a step more: MiniGrid's step-count reward (Empty-Random's entry)
+    ),
+    BundledEnv(
+        "CSRL/MiniGrid-DoorKey-8x8-v0", "DoorKey-8x8: several hundred layouts (scored on 20 drawn)", "minigrid_doorkey_8x8",
+        MiniGridDoorKeyEnv, kwargs={"size": 8}, max_episode_steps=640, optimum=0.9776, exact_optimum=minigrid_optimum,
+        optimality_gap=minigrid_gap, learn_steps=300_000, slow=True, slow_predict=True, goal_states=((35, 1, 0, 36, 10),),
+        gap_tolerance=0.0005,  # MiniGrid's step-count reward, as DoorKey-6x6's
+    ),
+    BundledEnv(
+        "CSRL/MiniGrid-Unlock-v0", "MiniGrid's Unlock: get the key, open the door (64 layouts)", "minigrid_unlock",
+        MiniGridUnlockEnv, max_episode_steps=288, optimum=0.9710, exact_optimum=minigrid_optimum,
+        optimality_gap=minigrid_gap, learn_steps=40_000, slow=True, goal_states=((30, 0, 0, 36, 4),),
+        gap_tolerance=0.0005,  # MiniGrid's step-count reward, as DoorKey-6x6's
+    ),
+    BundledEnv(
+        "CSRL/MiniGrid-RedBlueDoors-6x6-v0", "MiniGrid's RedBlueDoors: open the red door, then the blue one (16 layouts)",
+        "minigrid_redbluedoors", MiniGridRedBlueDoorsEnv, max_episode_steps=720, optimum=0.9841, exact_optimum=minigrid_optimum,
+        optimality_gap=minigrid_gap, learn_steps=20_000, slow=True, goal_states=((6, 0, 0, 0, 1, 1),),
+    ),
+    BundledEnv(
+        "CSRL/MiniGrid-KeyCorridorS3R1-v0", "MiniGrid's KeyCorridorS3R1: a key behind a door, a ball behind a locked one",
+        "minigrid_keycorridor", MiniGridKeyCorridorEnv, max_episode_steps=270, optimum=0.95, exact_optimum=minigrid_optimum,
+        optimality_gap=minigrid_gap, learn_steps=2_000, goal_states=((3, 0, 0, 0, 2, 5, 1, 1),),
+        gap_tolerance=0.0067,  # the hierarchy's own cost, 2 steps a start (recursively optimal; the card)
+    ),
+    BundledEnv(
+        "CSRL/MiniGrid-Empty-Random-5x5-v0", "MiniGrid's Empty-Random-5x5: no hierarchy, the flat default (R-MAX)", "minigrid_empty",
+        MiniGridEmptyEnv, max_episode_steps=100, optimum=0.9685, exact_optimum=minigrid_optimum,
+        optimality_gap=minigrid_gap, learn_steps=1_000,
+        # MiniGrid pays by the step count, which no feature holds: R-MAX's reward at the goal is
+        # the mean of what it was paid there, and the flat task (no goal to reach soonest) then
+        # takes longer paths from some starts; with reward="step_cost" the gap is 0
+        gap_tolerance=0.0113,
     ),
     BundledEnv(
         "Taxi-v4", "gymnasium's taxi with the README's Get/Put hierarchy and its DBN (`csrl_envs.taxi.TaxiFeatures` for R-MAXQ)", "taxi",

@@ -116,19 +116,21 @@ def test_envs_selects_the_suites_columns():
 
 def test_every_suite_makes_its_specs():
     """Every suite's grid can be built (without running it), with the budgets it documents."""
-    from sb3_csrl.benchmark.suites import zoo_settings
+    from sb3_csrl.benchmark.suites import zoo_entry
 
-    assert {name: len(s.envs) for name, s in SUITES.items()} == {"fig6": 1, "fig7": 1, "fig8": 1, "sparse": 5, "scale": 8, "deep": 2, "toytext": 1, "memory": 1}
+    assert {name: len(s.envs) for name, s in SUITES.items()} == {
+        "fig6": 1, "fig7": 1, "fig8": 1, "sparse": 5, "scale": 8, "deep": 2, "toytext": 1, "memory": 1, "minigrid": 6}
     sparse = {(s.env, s.algorithm): s for s in SUITES["sparse"].specs(1, None, None, ["csrl", "csrl_paper"])}
     assert sparse["HouseholdSparse", "csrl"].episodes == 200 and sparse["PickupPlaceSparse", "csrl"].env_kwargs == {"sparse": True}
     assert sparse["PickupPlace", "csrl_paper"].settings == {"goal_directed": False}
     assert SUITES["fig6"].algorithms["factored_rmax"].settings == {"task_selection": "random"}  # through the tasks, as the paper ran it
-    settings, n_envs = zoo_settings("ppo", "CSRL/PickupPlace-v0")
-    assert n_envs == 8 and settings["policy"] == "MlpPolicy" and "n_timesteps" not in settings
-    settings, n_envs = zoo_settings("dqn", "Taxi-v4")
-    assert n_envs == 1 and "env_wrapper" not in settings
-    assert json.dumps(settings)  # plain data: it travels to workers
-    assert np.isfinite(settings["learning_rate"])
+    zoo = zoo_entry("ppo", "CSRL/PickupPlace-v0")
+    assert zoo.n_envs == 8 and zoo.settings["policy"] == "MlpPolicy" and "n_timesteps" not in zoo.settings
+    assert zoo.normalize is None and zoo.wrapper is None
+    zoo = zoo_entry("dqn", "Taxi-v4")
+    assert zoo.n_envs == 1 and "env_wrapper" not in zoo.settings and zoo.wrapper == "csrl_envs.taxi:TaxiHierarchy"
+    assert json.dumps(zoo.settings)  # plain data: it travels to workers
+    assert np.isfinite(zoo.settings["learning_rate"])
 
 
 ROWS = [(suite, algo, env.label) for suite, s in SUITES.items() for algo in s.algorithms for env in s.envs]
@@ -202,3 +204,146 @@ def test_the_iqm_is_rliable_s_bit_for_bit(n):
     scores[0] = scores[-1]  # ties too
     assert iqm(scores) == metrics.aggregate_iqm(scores)
 
+
+
+# -- the minigrid suite -------------------------------------------------------------------------
+
+
+def test_minigrid_rows_run_tabular_on_the_symbolic_env_and_deep_on_minigrid_s_own(monkeypatch):
+    """CSRL and flat R-MAX on ``CSRL/MiniGrid-DoorKey-5x5-v0`` for 20,000 steps; PPO and DQN on
+    MiniGrid's env with rl-zoo's FlatObsWrapper, VecNormalize (its gamma) and rl-zoo's 100,000 steps."""
+    specs = {a: _spec("minigrid", a, "DoorKey5x5", monkeypatch) for a in SUITES["minigrid"].default}
+    for algo in ("csrl", "factored_rmax_flat"):
+        spec = specs[algo]
+        assert (spec.env_id, spec.wrapper, spec.normalize, spec.steps, spec.check) == ("CSRL/MiniGrid-DoorKey-5x5-v0", None, None, 20_000, "success")
+    assert specs["factored_rmax_flat"].settings == {}  # no task_selection: flat over all features
+    assert runs_module.make_model(specs["factored_rmax_flat"], None).planning == "global"
+    for algo, n_envs in (("ppo", 8), ("dqn", 1)):
+        spec = specs[algo]
+        assert (spec.env_id, spec.wrapper, spec.env_kwargs) == ("minigrid:MiniGrid-DoorKey-5x5-v0", "minigrid.wrappers:FlatObsWrapper", {})
+        assert (spec.normalize, spec.n_envs, spec.steps, spec.check) == ({"gamma": 0.99}, n_envs, 100_000, "success")
+    assert specs["ppo"].settings["learning_rate"] == 2.5e-4 and specs["ppo"].settings["n_steps"] == 128
+
+
+def test_minigrid_ppo_entries_are_rl_zoo_s_as_shipped_and_dqn_has_their_budgets():
+    import yaml
+
+    from sb3_csrl.zoo import config_path
+
+    rl_zoo3 = pytest.importorskip("rl_zoo3")
+    with open(os.path.join(os.path.dirname(rl_zoo3.__file__), "hyperparams", "ppo.yml")) as f:
+        theirs = {k: v for k, v in yaml.safe_load(f).items() if k.startswith("MiniGrid-")}
+    ours = {}
+    for algo in ("ppo", "dqn"):
+        with open(config_path(algo)) as f:
+            ours[algo] = {k: v for k, v in yaml.safe_load(f).items() if k.startswith("MiniGrid-")}
+    assert "MiniGrid-DoorKey-5x5-v0" in theirs and all(ours["ppo"][k] == v for k, v in theirs.items())
+    assert set(ours["ppo"]) - set(theirs) == {"MiniGrid-DoorKey-6x6-v0", "MiniGrid-DoorKey-8x8-v0", "MiniGrid-UnlockPickup-v0"}
+    assert {k: v["n_timesteps"] for k, v in ours["dqn"].items()} == {k: ours["ppo"][k]["n_timesteps"] for k in ours["dqn"]}
+    columns = {env.deep_env_id.partition(":")[2] for env in SUITES["minigrid"].envs}
+    assert set(ours["dqn"]) == columns | {"MiniGrid-UnlockPickup-v0"}
+
+
+def test_minigrid_fields_change_the_digest_and_leave_the_old_specs_digests(monkeypatch):
+    from dataclasses import replace
+
+    spec = _spec("minigrid", "ppo", "DoorKey5x5", monkeypatch)
+    for change in ({"normalize": None}, {"normalize": {"gamma": 0.9}}, {"env_id": "minigrid:MiniGrid-DoorKey-8x8-v0"}, {"wrapper": None}):
+        assert replace(spec, **change).digest != spec.digest
+    # deep/ppo/Taxi/seed0 as stored before normalize was a field (a RECORD_FORMAT bump changes it)
+    assert _spec("deep", "ppo", "Taxi", monkeypatch).digest == "2da636cf58"
+
+
+def test_vecnormalize_leaves_the_recorded_minigrid_returns_minigrid_s_own(monkeypatch):
+    """PPO's VecNormalize (rl-zoo's ``normalize: true``) scales the rewards the learner sees, while
+    Monitor, inside it, reports MiniGrid's own returns: ``1 - 0.9 * length / 250`` at the goal, 0 otherwise."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = runs_module.make_model(_spec("minigrid", "ppo", "DoorKey5x5", monkeypatch), None).get_env()
+    assert isinstance(env, VecNormalize) and env.gamma == 0.99 and env.norm_obs and env.norm_reward
+    rng, successes = np.random.default_rng(0), 0
+    env.reset()
+    while successes < 2:  # a random policy reaches the goal in about 3% of its episodes
+        _, scaled, dones, infos = env.step(rng.integers(7, size=env.num_envs))
+        for k in np.flatnonzero(dones):
+            r, length = infos[k]["episode"]["r"], infos[k]["episode"]["l"]
+            assert r == pytest.approx(1 - 0.9 * length / 250 if r > 0 else 0.0)
+            assert env.get_original_reward()[k] == pytest.approx(r)
+            if r > 0:
+                successes += 1
+                assert scaled[k] != pytest.approx(r)
+    env.close()
+
+
+def _minigrid_result(algo: str, seed: int, episodes: list[tuple[float, int]], steps: int, gap: float | None = None) -> dict:
+    """A stored result of a ``minigrid`` run with these (return, length) episodes."""
+    lengths = [length for _, length in episodes]
+    result = {"spec": {"suite": "minigrid", "algorithm": algo, "env": "DoorKey5x5", "seed": seed, "check": "success"},
+              "episodes": {"return": [r for r, _ in episodes], "length": lengths, "steps": np.cumsum(lengths).tolist(),
+                           "wall": [0.0] * len(episodes)}, "steps": steps, "wall": 1.5, "peak_memory_mb": 300.0}
+    return result if gap is None else {**result, "optimality_gap": gap}
+
+
+def test_minigrid_table_gives_the_steps_to_0_95_their_ratios_and_the_gaps(tmp_path):
+    """CSRL succeeds from its first episode (0.95 after 50 episodes, 500 steps); PPO after 50
+    failures of 250 steps (0.95 with 48 of the last 50: 12,980 steps, 26x); flat R-MAX never."""
+    from sb3_csrl.benchmark.report import EnvInfo, episode_table, plot_success, run_table
+    from sb3_csrl.benchmark.suites import _minigrid_table
+
+    win = (1 - 0.9 * 10 / 250, 10)
+    results = [r for seed in (0, 1) for r in (
+        _minigrid_result("csrl", seed, [win] * 100, 20_000, gap=0.0),
+        _minigrid_result("factored_rmax_flat", seed, [(0.0, 200)] * 100, 20_000, gap=0.5),
+        _minigrid_result("ppo", seed, [(0.0, 250)] * 50 + [win] * 100, 100_000),
+    )]
+    envs = {"DoorKey5x5": EnvInfo("DoorKey5x5", 0.9646, 0.09)}
+    runs = run_table(results, envs)
+    assert runs[runs["algorithm"] == "ppo"]["steps_to_0.95_success"].tolist() == [12_980, 12_980]
+    table = _minigrid_table(runs, results, envs)
+    assert "ppo / csrl, median steps: 26.0x to 0.95 success, 26.0x to 0.95 normalized" in table
+    assert "factored_rmax_flat / csrl, median steps: over 40x (not within 20000) to 0.95 success" in table
+    ppo_line = next(line for line in table.splitlines() if line.strip().startswith("ppo "))
+    assert "12980 (12980-12980)" in ppo_line and "0.001 (0.001-0.001) *" in ppo_line  # 0.9646 - 0.964, not exact
+    assert "0.000 (0.000-0.000)" in next(line for line in table.splitlines() if line.strip().startswith("csrl "))
+    plot_success(episode_table(results), str(tmp_path / "success.png"), "DoorKey5x5", points=10)  # the suite's: 100 points, 10 s
+    assert (tmp_path / "success.png").stat().st_size > 10_000
+
+
+def test_minigrid_missing_is_named_with_its_extra(tmp_path, monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "minigrid", None)  # import minigrid fails
+    with pytest.raises(SystemExit):
+        main(["--suite", "minigrid", "--out", str(tmp_path)])
+    assert "suite minigrid needs minigrid, not installed: pip install 'sb3-csrl[minigrid]'" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.slow
+def test_the_minigrid_suite_end_to_end(tmp_path, capsys):
+    """One seed of every row at 3,000 steps, each run in a process of its own: CSRL and flat R-MAX
+    succeed and are optimal from every start; DQN's gap is its shortfall, marked."""
+    assert main(["--suite", "minigrid", "--seeds", "1", "--steps", "3000", "--no-progress", "--out", str(tmp_path)]) == 0
+    runs = pd.read_csv(tmp_path / "minigrid_runs.csv").set_index("algorithm")
+    for algo in ("csrl", "factored_rmax_flat"):
+        assert runs.loc[algo, "steps_to_0.95_success"] < 3000 and runs.loc[algo, "optimality_gap"] == 0.0
+    assert np.isnan(runs.loc["ppo", "optimality_gap"]) and set(runs["steps"]) == {3000, 3072}  # PPO: whole rollouts of 8 x 128
+    assert " *" in capsys.readouterr().out and (tmp_path / "minigrid_DoorKey5x5.png").exists()
+
+
+def test_env_infos_adds_an_env_the_stored_file_lacks(tmp_path):
+    """A suite that gained an env after its ``<suite>_envs.json`` was written: the new env's
+    optimum is computed and added, the stored ones are read, not recomputed."""
+    import json
+    from types import SimpleNamespace
+
+    from sb3_csrl.benchmark.command import env_infos
+    from sb3_csrl.benchmark.report import EnvInfo
+
+    (tmp_path / "toy_envs.json").write_text(json.dumps({"Old": {"label": "Old", "optimal": 1.0, "random": 0.0}}))
+    asked = []
+    suite = SimpleNamespace(name="toy", envs=[SimpleNamespace(label="Old"), SimpleNamespace(label="New")],
+                            env_info=lambda env: asked.append(env.label) or EnvInfo("New", 2.0, 0.5))
+    infos = env_infos(suite, str(tmp_path))
+    assert asked == ["New"] and infos["New"].optimal == 2.0 and infos["Old"].optimal == 1.0
+    assert set(json.loads((tmp_path / "toy_envs.json").read_text())) == {"Old", "New"}

@@ -44,11 +44,11 @@ for _cls in (FactoredRMAX, FactoredEpsilonGreedy):
 ENUMERATE_UP_TO = 20_000  # observation spaces up to this many vectors are tried whole
 
 
-def entries(only_ours: bool = False, slow_marks: bool = False) -> list:
+def entries(only_ours: bool = False, slow_when: str | None = None) -> list:
     """The registry's entries as test parameters (``only_ours``: the ``CSRL/`` ids, whose
-    classes are ours; ``slow_marks``: an entry marked ``slow`` runs under ``-m slow``)."""
+    classes are ours; ``slow_when``: an entry whose field of that name is set runs under ``-m slow``)."""
     return [
-        pytest.param(e, id=e.label, marks=[pytest.mark.slow] if slow_marks and e.slow else [])
+        pytest.param(e, id=e.label, marks=[pytest.mark.slow] if slow_when and getattr(e, slow_when) else [])
         for e in BUNDLED_ENVS
         if e.registered_here or not only_ours
     ]
@@ -211,7 +211,7 @@ def test_the_exact_optimum_is_reproduced(entry):
 
 
 @pytest.mark.parametrize("name", ALGORITHMS)
-@pytest.mark.parametrize("entry", entries())
+@pytest.mark.parametrize("entry", entries(slow_when="slow_predict"))
 def test_predict_is_total_on_every_state(entry, name):
     """``predict`` returns an action from the action space for every state (goal and terminal
     ones too), before learning and after some, for both policies: SB3's contract."""
@@ -236,7 +236,7 @@ def test_predict_is_total_on_every_state(entry, name):
 # -- CSRL learns the optimum ------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("entry", entries(slow_marks=True))
+@pytest.mark.parametrize("entry", entries(slow_when="slow"))
 def test_csrl_learns_the_optimum(entry):
     """With its defaults (seed 0) after the entry's ``learn_steps``: the deployment policy's
     shortfall from the optimum over the start states (exact where the dynamics allow)."""

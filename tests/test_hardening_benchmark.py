@@ -44,6 +44,7 @@ def test_a_rerun_with_other_episodes_runs_again_and_the_table_follows(tmp_path, 
 @pytest.mark.parametrize("change", [
     {"episodes": 40}, {"steps": 1000}, {"settings": {"m": 5}}, {"objects": {"dbn": "csrl_envs.pickup_place:diuk_dbn()"}},
     {"env_kwargs": {"sparse": True}}, {"check": None}, {"cls": "FactoredRMAX"}, {"wrapper": "csrl_envs.taxi:TaxiHierarchy"},
+    {"env_id": "CSRL/MiniGrid-DoorKey-5x5-v0"}, {"normalize": {"gamma": 0.99}},
 ])
 def test_every_setting_that_changes_a_result_changes_where_it_is_stored(change):
     (spec,) = SUITES["fig6"].specs(1, 25, None, ["csrl"])

@@ -113,3 +113,18 @@ def test_the_core_never_imports_rl_zoo3():
 
     code = "import sys, sb3_csrl, csrl_envs; from sb3_csrl import CSRL; CSRL('CSRL/PickupPlace-v0'); assert 'rl_zoo3' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_launcher_trains_csrl_on_minigrid_with_the_packaged_config(tmp_path):
+    """``python -m sb3_csrl.zoo train --algo csrl --env CSRL/MiniGrid-DoorKey-5x5-v0`` reads the
+    packaged budget (2,000 steps) and saves a model optimal from every start of every layout."""
+    pytest.importorskip("minigrid")
+    from csrl_envs.minigrid import optimality_gap
+
+    env_id = "CSRL/MiniGrid-DoorKey-5x5-v0"
+    main(["train", "--algo", "csrl", "--env", env_id, "-f", str(tmp_path), "--seed", "0", "--eval-freq", "-1"])
+    (saved,) = (tmp_path / "csrl").glob("*/CSRL-MiniGrid-DoorKey-5x5-v0.zip")
+    env = gym.make(env_id)
+    model = CSRL.load(saved, env=env)
+    assert model.num_timesteps == 2000
+    assert optimality_gap(model, env) == pytest.approx(0.0, abs=1e-12)

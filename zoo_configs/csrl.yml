@@ -47,3 +47,48 @@ FrozenLake8x8-v1:  # no hierarchy: the flat default (R-MAX); FrozenLake declares
   m: 20
   gamma: 0.99
   r_max: 1.0
+
+# MiniGrid (the extra sb3-csrl[minigrid]), MiniGrid's random layouts as symbolic features with
+# their hierarchies (csrl_envs.minigrid); the budgets are the steps after which CSRL (seed 0) is
+# within 0.0005 of MiniGrid's optimal return from every start of every layout (docs/environments/).
+CSRL/MiniGrid-DoorKey-5x5-v0:
+  n_timesteps: 2000
+  policy: 'TabularPolicy'
+  m: 1
+  gamma: 0.99
+
+CSRL/MiniGrid-DoorKey-6x6-v0:
+  n_timesteps: 30000
+  policy: 'TabularPolicy'
+  m: 1
+  gamma: 0.99
+
+CSRL/MiniGrid-DoorKey-8x8-v0:  # about 90 s and 1.1 GB
+  n_timesteps: 300000
+  policy: 'TabularPolicy'
+  m: 1
+  gamma: 0.99
+
+CSRL/MiniGrid-Unlock-v0:
+  n_timesteps: 40000
+  policy: 'TabularPolicy'
+  m: 1
+  gamma: 0.99
+
+CSRL/MiniGrid-RedBlueDoors-6x6-v0:
+  n_timesteps: 20000
+  policy: 'TabularPolicy'
+  m: 1
+  gamma: 0.99
+
+CSRL/MiniGrid-KeyCorridorS3R1-v0:  # within 0.0067: the hierarchy's own cost (its card)
+  n_timesteps: 2000
+  policy: 'TabularPolicy'
+  m: 1
+  gamma: 0.99
+
+CSRL/MiniGrid-Empty-Random-5x5-v0:  # no hierarchy: the flat default
+  n_timesteps: 1000
+  policy: 'TabularPolicy'
+  m: 1
+  gamma: 0.99

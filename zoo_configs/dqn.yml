@@ -61,3 +61,48 @@ Taxi-v4:  # the same features as CSRL's (the README's hierarchy wrapper); tuned,
   exploration_fraction: 0.4652279752065329
   target_update_interval: 897
   policy_kwargs: "dict(net_arch=[400, 300])"
+
+# MiniGrid (Farama's minigrid, `pip install 'sb3-csrl[minigrid]'`). Ours, not tuned: rl_zoo3
+# 2.9.2's dqn.yml has no MiniGrid entry. rl-zoo's MiniGrid ideas (its PPO minigrid-defaults):
+# MiniGrid's env with its FlatObsWrapper, VecNormalize (`normalize: true`, with gamma), and the
+# PPO entry's budget; the DQN settings are rl-zoo's usual small-discrete ones, with a long
+# exploration (half the run) because only the goal pays.
+MiniGrid-DoorKey-5x5-v0: &dqn-minigrid
+  env_wrapper: minigrid.wrappers.FlatObsWrapper
+  normalize: true
+  n_timesteps: !!float 1e5  # as ppo.yml's entry of the env
+  policy: 'MlpPolicy'
+  learning_rate: !!float 2.5e-4
+  batch_size: 64
+  buffer_size: 100000
+  learning_starts: 1000
+  gamma: 0.99
+  target_update_interval: 1000
+  train_freq: 4
+  gradient_steps: 1
+  exploration_fraction: 0.5
+  exploration_final_eps: 0.05
+
+MiniGrid-DoorKey-8x8-v0:
+  <<: *dqn-minigrid
+  n_timesteps: !!float 1e6
+
+MiniGrid-UnlockPickup-v0:
+  <<: *dqn-minigrid
+  n_timesteps: !!float 1e6
+
+MiniGrid-DoorKey-6x6-v0:
+  <<: *dqn-minigrid
+  n_timesteps: !!float 1e6
+
+MiniGrid-Unlock-v0:
+  <<: *dqn-minigrid
+  n_timesteps: !!float 1e5
+
+MiniGrid-RedBlueDoors-6x6-v0:
+  <<: *dqn-minigrid
+  n_timesteps: !!float 1e6
+
+MiniGrid-KeyCorridorS3R1-v0:
+  <<: *dqn-minigrid
+  n_timesteps: !!float 5e5

@@ -50,3 +50,81 @@ Taxi-v4:  # the same features as CSRL's (the README's hierarchy wrapper)
   <<: *ppo
   n_timesteps: !!float 1e5
   env_wrapper: csrl_envs.taxi.TaxiHierarchy
+
+# MiniGrid (Farama's minigrid, `pip install 'sb3-csrl[minigrid]'`): rl_zoo3 2.9.2's own entries
+# as it ships them (rl_zoo3/hyperparams/ppo.yml, "Following https://github.com/lcswillems/rl-starter-files"),
+# on MiniGrid's envs with rl-zoo's observation wrapper. `normalize: true` is rl-zoo's VecNormalize
+# of observations and rewards, with the entry's gamma; the recorded returns stay MiniGrid's own.
+MiniGrid-Empty-Random-5x5-v0: &minigrid-defaults
+  env_wrapper: minigrid.wrappers.FlatObsWrapper # See GH/1320#issuecomment-1421108191
+  normalize: true
+  n_envs: 8 # number of environment copies running in parallel
+  n_timesteps: !!float 1e5
+  policy: 'MlpPolicy'
+  n_steps: 128 # batch size is n_steps * n_env
+  batch_size: 64 # Number of training minibatches per update
+  gae_lambda: 0.95 #  Factor for trade-off of bias vs variance for Generalized Advantage Estimator
+  gamma: 0.99
+  n_epochs: 10 #  Number of epoch when optimizing the surrogate
+  ent_coef: 0.0 # Entropy coefficient for the loss calculation
+  learning_rate: 2.5e-4 # The learning rate, it can be a function
+  clip_range: 0.2 # Clipping parameter, it can be a function
+
+MiniGrid-FourRooms-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 5e6
+  n_steps: 512
+
+MiniGrid-DoorKey-5x5-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 1e5
+
+MiniGrid-MultiRoom-N4-S5-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 1e7 # Unsolved
+
+MiniGrid-Fetch-5x5-N2-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 5e6
+
+MiniGrid-GoToDoor-5x5-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 5e6
+
+MiniGrid-PutNear-6x6-N2-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 1e7
+
+MiniGrid-RedBlueDoors-6x6-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 1e6
+  n_steps: 512
+
+MiniGrid-LockedRoom-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 1e7 # Unsolved
+
+MiniGrid-KeyCorridorS3R1-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 5e5
+
+MiniGrid-Unlock-v0:
+  <<: *minigrid-defaults
+
+MiniGrid-ObstructedMaze-2Dlh-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 1e7 # Unsolved
+
+# Ours, not rl-zoo's: rl_zoo3 2.9.2 ships no entry for these; minigrid-defaults with a budget of
+# 1e6 steps (10x DoorKey-5x5's, as rl-zoo gives the larger RedBlueDoors-6x6); DoorKey-6x6 likewise.
+MiniGrid-DoorKey-8x8-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 1e6
+
+MiniGrid-UnlockPickup-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 1e6
+
+MiniGrid-DoorKey-6x6-v0:
+  <<: *minigrid-defaults
+  n_timesteps: !!float 1e6

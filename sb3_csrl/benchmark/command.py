@@ -1,4 +1,4 @@
-"""``csrl-benchmark --suite NAME``: the paper's Figures 6-8 and CSRL beside DQN and PPO, as data.
+"""``csrl-benchmark --suite NAME``: the paper's Figures 6-8 and CSRL beside DQN and PPO (on MiniGrid too), as data.
 
 Usage: ``csrl-benchmark --suite fig6 [--seeds N] [--episodes E] [--steps S] [--workers W]
 [--out DIR] [--ray-address ADDR] [--algorithms a,b] [--envs e,f]`` (suites: :mod:`sb3_csrl.benchmark.suites`).
@@ -30,7 +30,8 @@ from sb3_csrl.benchmark.report import EnvInfo, episode_table, run_table, summary
 from sb3_csrl.benchmark.suites import SUITES, figures, optional_modules
 
 EXTRAS = {"pandas": ("pandas", "benchmark"), "rliable": ("rliable", "benchmark"), "arch": ("arch", "benchmark"),
-          "matplotlib": ("matplotlib", "benchmark"), "yaml": ("pyyaml", "benchmark"), "ray": ("ray", "ray")}
+          "matplotlib": ("matplotlib", "benchmark"), "yaml": ("pyyaml", "benchmark"), "ray": ("ray", "ray"),
+          "minigrid": ("minigrid", "minigrid")}
 """Optional module -> (its pip package, the extra of pyproject.toml that installs it)."""
 
 
@@ -48,15 +49,19 @@ def missing_packages(modules: list[str]) -> list[str]:
 
 
 def env_infos(suite, out: str) -> dict[str, EnvInfo]:
-    """The suite's envs' optimal and random mean returns, kept in ``out`` (computed once)."""
+    """The suite's envs' optimal and random mean returns, kept in ``out`` (each computed once; an
+    env the file lacks, one added to the suite since, say, is computed and added)."""
     path = os.path.join(out, f"{suite.name}_envs.json")
+    infos: dict[str, EnvInfo] = {}
     if os.path.exists(path):
         with open(path) as f:
-            return {k: EnvInfo(**v) for k, v in json.load(f).items()}
-    infos = {env.label: suite.env_info(env) for env in suite.envs}
-    os.makedirs(out, exist_ok=True)
-    with open(path, "w") as f:
-        json.dump({k: vars(v) for k, v in infos.items()}, f, indent=1)
+            infos = {k: EnvInfo(**v) for k, v in json.load(f).items()}
+    missing = [env for env in suite.envs if env.label not in infos]
+    if missing or not os.path.exists(path):
+        infos.update({env.label: suite.env_info(env) for env in missing})
+        os.makedirs(out, exist_ok=True)
+        with open(path, "w") as f:
+            json.dump({k: vars(v) for k, v in infos.items()}, f, indent=1)
     return infos
 
 

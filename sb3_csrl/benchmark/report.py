@@ -9,7 +9,7 @@
   wall time;
 - :func:`summary_markdown`: per env and algorithm, interquartile means with 95% stratified
   bootstrap intervals over the seeds (rliable, Agarwal et al., NeurIPS 2021) and medians;
-- :func:`plot_episodes`, :func:`plot_steps`, :func:`plot_profiles`: the figures.
+- :func:`plot_episodes`, :func:`plot_steps`, :func:`plot_success`, :func:`plot_profiles`: the figures.
 """
 
 from __future__ import annotations
@@ -63,17 +63,26 @@ def run_row(result: dict[str, Any], env: EnvInfo) -> dict[str, Any]:
     steps = np.asarray(episodes["steps"], dtype=np.int64)
     n = len(returns)
     window = min(WINDOW, max(n, 1))
-    moving = np.convolve(returns, np.ones(window) / window, mode="valid") if n else np.zeros(0)
-    reach = _first_reaching(normalized(moving, env.optimal, env.random), 0.95)
+
+    def moving_mean(per_episode: np.ndarray) -> np.ndarray:
+        return np.convolve(per_episode, np.ones(window) / window, mode="valid") if n else np.zeros(0)
+
+    def episodes_steps(reach: int | None) -> tuple[int | None, int | None]:  # of the window first reaching
+        return (None, None) if reach is None else (reach + window, int(steps[reach + window - 1]))
+
+    reach = episodes_steps(_first_reaching(normalized(moving_mean(returns), env.optimal, env.random), 0.95))
     row: dict[str, Any] = {
         "suite": spec["suite"], "algorithm": spec["algorithm"], "env": spec["env"], "seed": spec["seed"], "check": spec.get("check"),
         "episodes": n, "steps": result["steps"], "wall_time": result["wall"],
         "accumulated": float(returns.sum()), "regret": float(env.optimal * n - returns.sum()),
         "final_score": float(normalized(returns[-WINDOW:].mean(), env.optimal, env.random)) if n else float("nan"),
-        "episodes_to_0.95": None if reach is None else reach + window,
-        "steps_to_0.95": None if reach is None else int(steps[reach + window - 1]),
+        "episodes_to_0.95": reach[0], "steps_to_0.95": reach[1],
         "peak_memory_mb": result.get("peak_memory_mb"),
     }
+    if spec.get("check") == "success":  # MiniGrid: an episode succeeds when it pays (only the goal does)
+        success = _first_reaching(moving_mean((returns > 0).astype(np.float64)), 0.95)
+        row["episodes_to_0.95_success"], row["steps_to_0.95_success"] = episodes_steps(success)
+        row["final_shortfall"] = float(env.optimal - returns[-WINDOW:].mean()) if n else float("nan")
     if "steps_to_optimal" in result:
         at = result["steps_to_optimal"]
         row["steps_to_optimal"] = at
@@ -81,7 +90,8 @@ def run_row(result: dict[str, Any], env: EnvInfo) -> dict[str, Any]:
         row["final_optimal"] = result["final_optimal"]
     if "steps_to_optimal_deployed" in result:
         row["steps_to_optimal_deployed"] = result["steps_to_optimal_deployed"]
-    for key in ("greedy_gap", "optimal_starts", "greedy_start_value", "optimal_start_value", "converged_at", "simulations", "final_optimal_deployed"):
+    for key in ("greedy_gap", "optimal_starts", "greedy_start_value", "optimal_start_value", "converged_at", "simulations", "final_optimal_deployed",
+                "optimality_gap"):
         if key in result:
             row[key] = result[key]
     for step, figures in result.get("compared", {}).items():  # both policies' exact returns at a step
@@ -122,11 +132,12 @@ def interval(values: np.ndarray, statistic: str = "iqm", reps: int = 2000) -> tu
     return float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0])
 
 
-def _median_range(values: list) -> str:
+def _median_range(values: list, fmt: str = ".0f") -> str:
+    """``median (min-max)`` of the known values, with how many runs have one where some do not."""
     known = [v for v in values if v is not None and not (isinstance(v, float) and np.isnan(v))]
     if not known:
         return "never"
-    text = f"{np.median(known):.0f} ({min(known):.0f}-{max(known):.0f})"
+    text = f"{np.median(known):{fmt}} ({min(known):{fmt}}-{max(known):{fmt}})"
     return text if len(known) == len(values) else f"{text}, {len(known)}/{len(values)} runs"
 
 
@@ -248,17 +259,57 @@ def plot_steps(episodes, env: EnvInfo, path: str, title: str, budget: int, bins:
                     curve[j] = curve[j - 1]
             curve[np.isnan(curve)] = env.random
             per_seed.append(curve)
-        mean, low, high = _band(np.asarray(per_seed))
-        x = (edges[:-1] + edges[1:]) / 2
-        ax.plot(x, mean, color=f"C{k}", label=algo)
-        ax.fill_between(x, low, high, color=f"C{k}", alpha=0.2)
+        _plot_band(ax, (edges[:-1] + edges[1:]) / 2, np.asarray(per_seed), k, algo)
     ax.axhline(env.optimal, color="k", linestyle="--", linewidth=1, label="optimum")
     ax.set(xlabel="environment steps", ylabel="mean episode return (95% band)", title=title)
+    _save(fig, ax, path)
+
+
+def _plot_band(ax, x: np.ndarray, per_seed: np.ndarray, k: int, label: str) -> None:
+    """The mean over seeds (rows of ``per_seed``) against ``x`` in colour ``k``, with its 95% band."""
+    mean, low, high = _band(per_seed)
+    ax.plot(x, mean, color=f"C{k}", label=label)
+    ax.fill_between(x, low, high, color=f"C{k}", alpha=0.2)
+
+
+def _save(fig, ax, path: str) -> None:
+    """Grid, legend, and the figure written to ``path``."""
+    import matplotlib.pyplot as plt
+
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_success(episodes, path: str, title: str, points: int = 100) -> None:
+    """The :data:`WINDOW`-episode moving success rate (an episode succeeds when its return is
+    positive: MiniGrid pays only at the goal) against environment steps, log scale: each run's
+    rate over its last finished episodes, as the table's steps to 0.95 reads it, at ``points``
+    steps from the first by which every seed finished a window to the row's shortest run; mean
+    over the seeds with a 95% band; dotted: 0.95."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for k, (algo, rows) in enumerate(episodes.groupby("algorithm", sort=False)):
+        runs = [run for _, run in rows.groupby("seed")]
+        window = min(WINDOW, *(len(run) for run in runs))  # as run_row: fewer episodes, all of them
+        start = max(int(run["steps"].iloc[window - 1]) for run in runs)
+        grid = np.geomspace(start, max(start, min(int(run["steps"].max()) for run in runs)), points)
+        per_seed = []
+        for run in runs:
+            done = np.concatenate([[0.0], np.cumsum(run["return"].to_numpy() > 0)])
+            last = np.searchsorted(run["steps"].to_numpy(), grid, side="right")  # episodes finished by each step
+            per_seed.append((done[last] - done[last - window]) / window)
+        _plot_band(ax, grid, np.asarray(per_seed), k, algo)
+    ax.axhline(0.95, color="k", linestyle=":", linewidth=1, label="0.95")
+    ax.set_xscale("log")
+    ax.set(xlabel="environment steps (log scale)", ylabel=f"{WINDOW}-episode success rate (95% band)", title=title, ylim=(-0.02, 1.02))
+    _save(fig, ax, path)
 
 
 def plot_profiles(runs, path: str, title: str) -> None:

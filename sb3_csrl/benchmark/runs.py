@@ -55,8 +55,12 @@ class RunSpec:
         the deployment policy is optimal from all of them: the discounted optimum of what the
         env pays, with the learner's gamma), ``"toy_text"`` (the greedy start value
         on a toy-text env's true model), ``"converge"`` (stop once the last 50 episodes are
-        within 5% of ``optimal``), ``"memory"`` (resident memory every 5,000 steps) or ``None``
+        within 5% of ``optimal``), ``"memory"`` (resident memory every 5,000 steps), ``"success"``
+        (MiniGrid: the tabular rows' final optimality gap, exact, from the registry; the success
+        rates are read off the episodes) or ``None``
     :param optimal: the env's optimal mean return (for ``"converge"``)
+    :param normalize: DQN and PPO: VecNormalize's keywords (rl-zoo's ``normalize``, with the
+        algorithm's gamma) around the vectorized envs, or ``None``: none
     """
 
     suite: str
@@ -74,6 +78,7 @@ class RunSpec:
     steps: int | None = None
     check: str | None = None
     optimal: float | None = None
+    normalize: dict[str, Any] | None = None
 
     @property
     def key(self) -> str:
@@ -84,10 +89,15 @@ class RunSpec:
     def digest(self) -> str:
         """A short hash of every field that changes the run's result, and of :data:`RECORD_FORMAT`:
         a stored result is reused only by a spec with the same digest. ``optimal`` is left out:
-        it follows from the env (hashed) and, as a float, may differ in its last digit between machines."""
-        fields = {k: v for k, v in asdict(self).items() if k != "optimal"}
+        it follows from the env (hashed) and, as a float, may differ in its last digit between machines;
+        so are the fields of :data:`HASHED_WHEN_SET` at ``None`` (the digests of the specs from before them stay)."""
+        fields = {k: v for k, v in asdict(self).items() if k != "optimal" and not (k in HASHED_WHEN_SET and v is None)}
         text = json.dumps({"format": RECORD_FORMAT, **fields}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+HASHED_WHEN_SET = ("normalize",)
+""":class:`RunSpec` fields added after :data:`RECORD_FORMAT` 1, left out of the digest at ``None``."""
 
 
 def resolve(path: str) -> Any:
@@ -180,7 +190,12 @@ def make_model(spec: RunSpec, tensorboard_log: str | None):
         torch.set_num_threads(1)
 
         wrapper = resolve(spec.wrapper) if spec.wrapper else None
+        # Monitor wraps each env inside ``wrapper`` and VecNormalize: the recorded returns are the env's own.
         env = make_vec_env(spec.env_id, n_envs=spec.n_envs, seed=spec.seed, env_kwargs=spec.env_kwargs, wrapper_class=wrapper)
+        if spec.normalize is not None:  # as rl-zoo's ExperimentManager for a config's `normalize`
+            from stable_baselines3.common.vec_env import VecNormalize
+
+            env = VecNormalize(env, **spec.normalize)
         if isinstance(settings.get("policy_kwargs"), str):
             settings["policy_kwargs"] = eval(settings["policy_kwargs"], {"dict": dict})  # rl-zoo's own convention
         policy = settings.pop("policy", "MlpPolicy")
@@ -265,6 +280,10 @@ def execute(spec: RunSpec, out: str | None = None) -> dict[str, Any]:
         policy = model.predict(np.arange(env.observation_space.n), deterministic=True)[0]
         record["greedy_start_value"] = mdp.start_value(mdp.policy_values(policy, gamma))
         record["optimal_start_value"] = mdp.start_value(mdp.optimal_values(gamma))
+    if spec.check == "success" and spec.cls not in ("DQN", "PPO"):  # DQN and PPO run on MiniGrid's own env: no exact model
+        from csrl_envs.registry import bundled_env
+
+        record["optimality_gap"] = bundled_env(spec.env_id).optimality_gap(model, gym.make(spec.env_id, **spec.env_kwargs))
     if convergence is not None:
         record["converged_at"] = convergence.converged_at
         record["simulations"] = float(model.core.stats()["simulations"])

@@ -17,11 +17,20 @@
            place and on Taxi-v4 with the README's hierarchy, at equal environment-step budgets
 ``toytext`` FrozenLake8x8 with the flat default: the greedy start value on the true model
 ``memory`` one long household run with its memory sampled every 5,000 steps
+``minigrid`` MiniGrid's DoorKey 5x5, 6x6 and 8x8, Unlock, RedBlueDoors-6x6 and KeyCorridorS3R1:
+           CSRL with the env's hierarchy and flat Factored R-MAX on its symbolic features, SB3's
+           PPO and DQN on MiniGrid's own env with rl-zoo's FlatObsWrapper, VecNormalize and
+           settings (rl-zoo's budget, e.g. 100,000 steps on DoorKey-5x5); steps until a 0.95
+           success rate and a normalized 0.95, the final optimality gap, wall time, peak memory
+           (a process per run). The tabular rows run a fixed budget per env (``MINIGRID``) rather
+           than stop at the 0.95s: the budget gives every run its final gap at the same point
+           (the steps after which CSRL, seed 0, is within 0.0005 of the optimum) and a whole curve
 =========  ==============================================================================
 """
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -34,22 +43,30 @@ from sb3_csrl.benchmark.runs import RunSpec
 
 @dataclass(frozen=True)
 class Algo:
-    """A row of a suite: the class and its settings."""
+    """A row of a suite: the class and its settings (``zoo_budget``: DQN or PPO run for their
+    rl-zoo entry's ``n_timesteps``, not the suite's step budget)."""
 
     cls: str
     settings: dict[str, Any] = field(default_factory=dict)
     objects: dict[str, str] = field(default_factory=dict)
+    zoo_budget: bool = False
 
 
 @dataclass(frozen=True)
 class Env:
-    """A column of a suite: the env, how to make it and what to check on it."""
+    """A column of a suite: the env, how to make it and what to check on it.
+
+    DQN and PPO run on ``env_id`` with ``wrapper`` (CSRL's features), or, given ``deep_env_id``
+    (gymnasium's ``"module:id"``, the module registering the id), on that env wrapped as their
+    rl-zoo entry for the id says (``env_wrapper``): MiniGrid's own env beside its symbolic one.
+    """
 
     label: str
     env_id: str
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     wrapper: str | None = None
     check: str | None = None
+    deep_env_id: str | None = None
 
 
 @dataclass
@@ -64,6 +81,7 @@ class Suite:
     episodes: int | dict[str, int] | None = None  # per env label, or for every env
     steps: dict[str, int] | None = None  # env label -> step budget
     fresh: bool = False  # a process per run (its peak memory is its own)
+    modules: tuple[str, ...] = ()  # optional modules its envs need (checked before the first run)
     info: Callable[[Env], EnvInfo] | None = None
     table: Callable[[Any, dict, dict], str] | None = None
 
@@ -77,17 +95,20 @@ class Suite:
             info = self.env_info(env)
             for algo_name in algorithms:
                 algo = self.algorithms[algo_name]
+                run = dict(settings=dict(algo.settings), env_id=env.env_id, env_kwargs=dict(env.env_kwargs), wrapper=env.wrapper)
+                budget = (self.steps or {}).get(env.label)
+                if algo.cls in ("DQN", "PPO"):
+                    zoo = zoo_entry(algo.cls.lower(), env.deep_env_id or env.env_id)
+                    run.update(settings=zoo.settings, n_envs=zoo.n_envs, normalize=zoo.normalize)
+                    if env.deep_env_id is not None:
+                        run.update(env_id=env.deep_env_id, env_kwargs={}, wrapper=zoo.wrapper)
+                    budget = zoo.n_timesteps if algo.zoo_budget else budget
                 for seed in range(seeds):
-                    settings, n_envs = dict(algo.settings), 1
-                    if algo.cls in ("DQN", "PPO"):
-                        settings, n_envs = zoo_settings(algo.cls.lower(), env.env_id)
                     out.append(RunSpec(
-                        suite=self.name, algorithm=algo_name, env=env.label, seed=seed, cls=algo.cls, settings=settings,
-                        objects=dict(algo.objects), env_id=env.env_id, env_kwargs=dict(env.env_kwargs), wrapper=env.wrapper,
-                        n_envs=n_envs, episodes=episodes if episodes is not None else (
+                        suite=self.name, algorithm=algo_name, env=env.label, seed=seed, cls=algo.cls, objects=dict(algo.objects),
+                        episodes=episodes if episodes is not None else (
                             self.episodes.get(env.label) if isinstance(self.episodes, dict) else self.episodes),
-                        steps=steps if steps is not None else (self.steps or {}).get(env.label),
-                        check=env.check, optimal=info.optimal,
+                        steps=steps if steps is not None else budget, check=env.check, optimal=info.optimal, **copy.deepcopy(run),
                     ))
         return out
 
@@ -102,20 +123,43 @@ class Suite:
 _ENV_INFO: dict[str, dict[str, EnvInfo]] = {}
 
 
-def zoo_settings(algo: str, env_id: str) -> tuple[dict[str, Any], int]:
-    """DQN's or PPO's constructor settings for ``env_id`` from the packaged rl-zoo config, and
-    their number of parallel envs (the keys rl-zoo itself reads are left out)."""
+@dataclass(frozen=True)
+class ZooEntry:
+    """What the packaged rl-zoo config gives a DQN or PPO run on an env id: the constructor
+    settings (the keys rl-zoo itself reads left out), the parallel envs, the step budget, the env
+    wrapper (``"module:Class"``) and VecNormalize's keywords (``None``: no VecNormalize)."""
+
+    settings: dict[str, Any]
+    n_envs: int
+    n_timesteps: int | None
+    wrapper: str | None
+    normalize: dict[str, Any] | None
+
+
+def zoo_entry(algo: str, env_id: str) -> ZooEntry:
+    """DQN's or PPO's entry for ``env_id`` (``"module:id"``: for ``id``) in the packaged rl-zoo
+    config (its ``default`` where it has none). ``normalize`` as rl-zoo's ExperimentManager reads
+    it: ``true``, a dict or a Python dict string, with the entry's ``gamma`` as VecNormalize's."""
     import yaml
 
     from sb3_csrl.zoo import config_path
 
     with open(config_path(algo)) as f:
         configs = yaml.safe_load(f)
-    entry = dict(configs.get(env_id, configs["default"]))
-    n_envs = int(entry.pop("n_envs", 1))
-    for key in ("n_timesteps", "env_wrapper", "env_kwargs", "normalize", "frame_stack", "callback", "monitor_kwargs"):
+    entry = dict(configs.get(env_id.rpartition(":")[2], configs["default"]))
+    n_envs, n_timesteps = int(entry.pop("n_envs", 1)), entry.pop("n_timesteps", None)
+    wrapper, normalize = entry.pop("env_wrapper", None), entry.pop("normalize", False)
+    if not isinstance(wrapper, (str, type(None))):
+        raise ValueError(f"{config_path(algo)}, {env_id}: only one env_wrapper without keywords is supported, not {wrapper!r}")
+    vec_normalize = None
+    if normalize is not False:  # true, a dict, or a dict as Python text ("dict(norm_obs=False)")
+        vec_normalize = eval(normalize, {"dict": dict}) if isinstance(normalize, str) else dict(normalize) if isinstance(normalize, dict) else {}
+        if "gamma" in entry:  # rl-zoo: "the same discount factor as for the algorithm"
+            vec_normalize["gamma"] = entry["gamma"]
+    for key in ("env_kwargs", "frame_stack", "callback", "monitor_kwargs"):
         entry.pop(key, None)
-    return entry, n_envs
+    return ZooEntry(entry, n_envs, None if n_timesteps is None else int(n_timesteps),
+                    None if wrapper is None else ":".join(wrapper.rsplit(".", 1)), vec_normalize)
 
 
 # -- what each env is measured against ---------------------------------------------------------
@@ -165,6 +209,18 @@ def _toy_text_info(env: Env) -> EnvInfo:
     made = gym.make(env.env_id)
     mdp = TabularMDP.from_toy_text(made)
     return EnvInfo(env.label, mdp.start_value(mdp.finite_horizon_values(made.spec.max_episode_steps or 1000)), _random(env))
+
+
+def _registry_info(env: Env) -> EnvInfo:
+    """A bundled env's optimum as the registry computes it (``exact_optimum``; MiniGrid: over
+    every start of every layout) and a uniformly random policy's mean return on it."""
+    import gymnasium as gym
+
+    import sb3_csrl  # noqa: F401
+    from csrl_envs.registry import bundled_env
+
+    made = gym.make(env.env_id, **env.env_kwargs)
+    return EnvInfo(env.label, bundled_env(env.env_id).exact_optimum(made.unwrapped), _random(env))
 
 
 def _by_env(env: Env) -> EnvInfo:
@@ -307,6 +363,52 @@ def _deep_table(runs, results, envs) -> str:
     return "\n".join(lines)
 
 
+def _median_steps(values) -> float:
+    """The median over seeds with a run that never got there counted as infinitely many steps."""
+    return float(np.median([np.inf if v is None or np.isnan(v) else v for v in values]))
+
+
+def _minigrid_table(runs, results, envs) -> str:
+    """Per env and row, median (min-max) over the seeds: env steps until the 50-episode moving
+    success rate and normalized return reach 0.95, the final gap, wall time and peak memory; then
+    PPO's, DQN's and flat R-MAX's steps over CSRL's."""
+    from sb3_csrl.benchmark.report import WINDOW, _median_range
+
+    columns = (("steps_to_0.95_success", "steps to 0.95 success", ".0f"), ("steps_to_0.95", "steps to 0.95 normalized", ".0f"),
+               ("final_gap", "final gap", ".3f"), ("wall_time", "wall s", ".1f"), ("peak_memory_mb", "peak MB", ".0f"))
+    lines = []
+    for env_label, env_runs in runs.groupby("env", sort=False):
+        info = envs[env_label]
+        lines.append(f"{env_label}: optimal mean return {info.optimal:.4f}, uniformly random {info.random:.4f}; median (min-max) over the seeds")
+        table, medians = [["algorithm", "seeds", "budget", *(title for _, title, _ in columns)]], {}
+        for algo, rows in env_runs.groupby("algorithm", sort=False):
+            exact = "optimality_gap" in rows and rows["optimality_gap"].notna().all()
+            rows = rows.assign(final_gap=rows["optimality_gap"] if exact else rows["final_shortfall"])
+            cells = [_median_range(rows[column].tolist(), fmt) for column, _, fmt in columns]
+            cells[2] += "" if exact else " *"
+            table.append([algo, str(len(rows)), str(int(rows["steps"].max())), *cells])
+            medians[algo] = [(_median_steps(rows[c]), int(rows["steps"].max())) for c, _, _ in columns[:2]]
+        widths = [max(len(row[j]) for row in table) for j in range(len(table[0]))]
+        lines += ["  " + "  ".join(cell.ljust(w) if j == 0 else cell.rjust(w) for j, (cell, w) in enumerate(zip(row, widths))) for row in table]
+        for algo in ("ppo", "dqn", "factored_rmax_flat"):
+            if algo in medians and "csrl" in medians:
+                ratios = []
+                for (mine, budget), (csrl, _) in zip(medians[algo], medians["csrl"]):
+                    if np.isinf(csrl):
+                        ratios.append("- (CSRL not within its budget)")
+                    else:
+                        ratios.append(f"{mine / csrl:.1f}x" if np.isfinite(mine) else f"over {budget / csrl:.0f}x (not within {budget})")
+                lines.append(f"  {algo} / csrl, median steps: {ratios[0]} to 0.95 success, {ratios[1]} to 0.95 normalized")
+        lines.append("")
+    lines.append(f"success: an episode's return > 0 (MiniGrid pays only at the goal); 0.95: of the {WINDOW}-episode moving "
+                 "success rate, and of the moving mean return normalized, (R - R_random) / (R* - R_random); a median counts a "
+                 "run that never got there as infinitely many steps. Final gap: the exact mean shortfall from the optimum of "
+                 "the deployment policy (predict(deterministic=True)) over every start of every layout; * on MiniGrid's "
+                 f"flat-observation env, which has no exact model: the optimum minus the last {WINDOW} training episodes' mean "
+                 "return. Wall s: training alone; peak MB: the run's own process")
+    return "\n".join(lines)
+
+
 def _toytext_table(runs, results, envs) -> str:
     lines = ["seed  greedy start value  optimal  fraction  wall s"]
     fractions = []
@@ -333,6 +435,20 @@ def _memory_table(runs, results, envs) -> str:
 # -- the suites ---------------------------------------------------------------------------------
 
 TASKS = {"task_selection": "random"}
+
+
+def minigrid_env(label: str, name: str) -> Env:
+    """The ``minigrid`` suite's column for MiniGrid's ``MiniGrid-<name>-v0``: the tabular rows on
+    its symbolic ``CSRL/MiniGrid-<name>-v0``, DQN and PPO on MiniGrid's own env."""
+    return Env(label, f"CSRL/MiniGrid-{name}-v0", check="success", deep_env_id=f"minigrid:MiniGrid-{name}-v0")
+
+
+MINIGRID = {
+    "DoorKey5x5": ("DoorKey-5x5", 20_000), "DoorKey6x6": ("DoorKey-6x6", 40_000), "DoorKey8x8": ("DoorKey-8x8", 300_000),
+    "Unlock": ("Unlock", 40_000), "RedBlueDoors": ("RedBlueDoors-6x6", 30_000), "KeyCorridorS3R1": ("KeyCorridorS3R1", 10_000),
+}
+"""The ``minigrid`` suite's columns: label -> (MiniGrid's name, the tabular rows' step budget); DQN
+and PPO take the ``n_timesteps`` of their entry for ``MiniGrid-<name>-v0`` in ``zoo_configs/``."""
 
 SUITES: dict[str, Suite] = {
     "fig6": Suite(
@@ -416,6 +532,16 @@ SUITES: dict[str, Suite] = {
         envs=[Env("FrozenLake8x8", "FrozenLake8x8-v1", check="toy_text")],
         default=["csrl"], seeds=5, steps={"FrozenLake8x8": 200_000}, info=_by_env, table=_toytext_table,
     ),
+    # the budgets: MINIGRID's for the tabular rows (why fixed: the module docstring), rl-zoo's for DQN and PPO
+    "minigrid": Suite(
+        "minigrid",
+        algorithms={"csrl": Algo("CSRL"), "factored_rmax_flat": Algo("FactoredRMAX"),  # flat: one model over all features
+                    "ppo": Algo("PPO", zoo_budget=True), "dqn": Algo("DQN", zoo_budget=True)},
+        envs=[minigrid_env(label, name) for label, (name, _) in MINIGRID.items()],
+        default=["csrl", "factored_rmax_flat", "ppo", "dqn"], seeds=5,
+        steps={label: steps for label, (_, steps) in MINIGRID.items()}, fresh=True, modules=("minigrid",),
+        info=_registry_info, table=_minigrid_table,
+    ),
     "memory": Suite(
         "memory",
         algorithms={"csrl": Algo("CSRL")},
@@ -425,15 +551,16 @@ SUITES: dict[str, Suite] = {
 }
 
 
-FIGURES = ("fig6", "fig7", "fig8", "deep")
+FIGURES = ("fig6", "fig7", "fig8", "deep", "minigrid")
 """The suites :func:`figures` draws PNGs for."""
 
 
 def optional_modules(suite: Suite, algorithms: list[str]) -> list[str]:
     """The modules of optional extras that ``suite`` with these rows imports: pandas and rliable
     (with arch) for its tables and summary, matplotlib for its figures, pyyaml for DQN's and
-    PPO's rl-zoo settings (what ``csrl-benchmark`` checks before the first run)."""
-    modules = ["pandas", "rliable", "arch"]
+    PPO's rl-zoo settings, and the suite's own (``minigrid``) (what ``csrl-benchmark`` checks
+    before the first run)."""
+    modules = ["pandas", "rliable", "arch", *suite.modules]
     if suite.name in FIGURES:
         modules.append("matplotlib")
     if any(suite.algorithms[a].cls in ("DQN", "PPO") for a in algorithms):
@@ -444,7 +571,7 @@ def optional_modules(suite: Suite, algorithms: list[str]) -> list[str]:
 def figures(suite: Suite, episodes, runs, envs: dict[str, EnvInfo], out: str) -> list[str]:
     """The suite's PNGs under ``out`` (episodic suites: reward per episode and accumulated
     reward as the paper's figures; ``deep``: return against environment steps and the
-    performance profiles of the final scores)."""
+    performance profiles of the final scores; ``minigrid``: success rate against environment steps)."""
     from sb3_csrl.benchmark import report
 
     paths = []
@@ -456,6 +583,8 @@ def figures(suite: Suite, episodes, runs, envs: dict[str, EnvInfo], out: str) ->
         if suite.name == "deep":
             budget = int(runs[runs["env"] == env.label]["steps"].max())
             report.plot_steps(rows, envs[env.label], path, f"{env.label}: CSRL, DQN and PPO", budget)
+        elif suite.name == "minigrid":
+            report.plot_success(rows, path, f"{env.label}: {report.WINDOW}-episode moving success rate")
         elif suite.name in FIGURES:
             report.plot_episodes(rows, envs[env.label], path, f"{suite.name}, {env.label}", bin_size={"fig6": 10, "fig7": 5, "fig8": 2}[suite.name])
         else:
