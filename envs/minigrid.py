@@ -80,11 +80,6 @@ class Layout:
                     return xy
         raise AttributeError(name)
 
-    @property
-    def where(self) -> tuple[tuple[str, tuple[int, int]], ...]:
-        """The layout without its seed: two seeds drawing the same cells are one layout."""
-        return self.cells
-
 
 class SymbolicMiniGridEnv(gym.Env):
     """A MiniGrid env as a `MultiDiscrete` feature vector read off its state (the base of the
@@ -860,10 +855,10 @@ def env_layouts(key: tuple, n: int | None = None, seed: int = 0) -> tuple[Layout
     misses, s = 0, seed
     while (n is None and misses < 500) or (n is not None and len(found) < n):
         env._rebuild(s)
-        if env.layout.where in found:
+        if env.layout.cells in found:  # two seeds drawing the same cells are one layout
             misses += 1
         else:
-            found[env.layout.where], misses = env.layout, 0
+            found[env.layout.cells], misses = env.layout, 0
         s += 1
     return tuple(found.values())
 
