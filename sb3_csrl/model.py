@@ -767,7 +767,10 @@ class NodeModel:
 
     def _mark(self, j: int, states: np.ndarray) -> None:
         if len(states):
-            self._pending[j].append(states)
+            rows = self._pending[j]
+            rows.append(states)
+            if len(rows) > 64:  # a node not planned for long: keep its marks one array, at most its states
+                self._pending[j] = [np.unique(np.concatenate(rows))]
             self._has_dirty = True
 
     def _pending_states(self, j: int) -> np.ndarray:
