@@ -638,6 +638,14 @@ class NodeModel:
         self._stride_of = dict(zip(self.features, self.strides.tolist()))
         digits = self._digits(np.arange(self.n_states, dtype=np.int64))  # feature -> values column
         self.components = h.node_components(name)
+        shared: dict[tuple[int, ...], np.ndarray] = {}  # one array per parent set: MiniGrid's are all alike
+
+        def index_over(features: Sequence[int]) -> np.ndarray:
+            key = tuple(features)
+            if key not in shared:
+                shared[key] = self._index(digits, features)
+            return shared[key]
+
         # For each local action and component: factor key, parent value of every state.
         self.parent_index: list[list[tuple[tuple[int, int], np.ndarray]]] = []
         for a in self.actions:
@@ -651,7 +659,7 @@ class NodeModel:
                         f"the DBN's parents must lie inside each planned task's features (or plan globally)"
                     )
                 key = (comp.index, h.factor_action(comp.index, int(a)))
-                per_comp.append((key, self._index(digits, h.parent(comp.index, int(a)))))
+                per_comp.append((key, index_over(h.parent(comp.index, int(a)))))
             self.parent_index.append(per_comp)
         for a in self.actions:
             outside = set(h.reward_parent(int(a))) - set(self.features)
@@ -660,7 +668,7 @@ class NodeModel:
                     f"the reward of action {h.actions[a]!r} depends on {sorted(h.feature_names[f] for f in outside)}, "
                     f"which node {name!r} does not have"
                 )
-        self.reward_index = [self._index(digits, h.reward_parent(int(a))) for a in self.actions]
+        self.reward_index = [index_over(h.reward_parent(int(a))) for a in self.actions]
         # Contribution of each component value to the node state index.
         self.component_offset = []
         for comp in self.components:
@@ -682,9 +690,9 @@ class NodeModel:
         self.goal_directed = bool(goal_directed and self.has_goal)
         self.slack, self.reach_slack = planning.goal_slacks(tol, gamma) if self.goal_directed else (planning.TIE, planning.TIE_REACH)
         self.reach_unknown = float(reach_unknown)
-        del digits
+        del digits, shared
         S, A = self.n_states, len(self.actions)
-        self.nxt = np.zeros((S, A, 1), dtype=np.int64)
+        self.nxt = np.zeros((S, A, 1), dtype=np.int32)  # state indices: below MAX_NODE_STATES
         self.prob = np.zeros((S, A, 1), dtype=np.float64)
         self.reward = np.zeros((S, A), dtype=np.float64)
         self.known = np.zeros((S, A), dtype=bool)
@@ -694,6 +702,9 @@ class NodeModel:
         self._has_dirty = False
         # (factor key or "reward", local action) -> (source, states sorted by parent value, those values)
         self._inverse: dict[tuple[Any, int], tuple[Any, np.ndarray, np.ndarray]] = {}
+        # id of a parent-value array read as it is -> (it, its sorting): the uses that read one
+        # array (every action of a node whose parents are all its features) share one sort
+        self._sorted: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.version = 0  # bumped by every re-plan, so caches of this node's policy can tell
         self._planned_copy: tuple[tuple[int, int], NodeModel] | None = None  # see planned()
         self._reset_links()
@@ -760,8 +771,15 @@ class NodeModel:
         entry = self._inverse.get(use)
         if entry is None or entry[0] is not source:
             values = index if source is None else source.project(index)
-            order = np.argsort(values, kind="stable")
-            entry = self._inverse[use] = (source, order, values[order])
+            known = self._sorted.get(id(values))
+            if known is not None and known[0] is values:
+                order, ordered = known[1], known[2]
+            else:
+                order = np.argsort(values, kind="stable")
+                ordered = values[order]
+                if values is index:  # a projection is a new array each time: only the index itself is shared
+                    self._sorted[id(index)] = (index, order, ordered)
+            entry = self._inverse[use] = (source, order, ordered)
         lo, hi = entry[2].searchsorted((parent, parent + 1))  # integer values: == parent is [parent, parent + 1)
         return entry[1][lo:hi]
 

@@ -53,7 +53,7 @@ class TaskModel(NamedTuple):
     """A node's learned model as the kernels read it (Theorem 1's product, assembled by
     :class:`sb3_csrl.model.NodeModel`)."""
 
-    nxt: np.ndarray  # int64 [S, A, B] next-state indices
+    nxt: np.ndarray  # int32 [S, A, B] next-state indices
     prob: np.ndarray  # float64 [S, A, B] P(move there, the episode going on)
     reward: np.ndarray  # float64 [S, A] mean reward
     known: np.ndarray  # bool [S, A] every factor of the pair reached the threshold
@@ -77,17 +77,19 @@ class Predecessors(NamedTuple):
     """The incoming edges of every state: a doubly linked list per target state. Edge
     ``e = (s * A + a) * B + j`` is entry ``j`` of row ``(s, a)``."""
 
-    head: np.ndarray  # int64 [S] first edge into the state (-1: none)
-    edge_next: np.ndarray  # int64 [S * A * B]
-    edge_prev: np.ndarray  # int64 [S * A * B]
-    edge_target: np.ndarray  # int64 [S * A * B] the edge's target while linked (-1: unlinked)
+    head: np.ndarray  # int32 or int64 [S] first edge into the state (-1: none)
+    edge_next: np.ndarray  # [S * A * B]
+    edge_prev: np.ndarray  # [S * A * B]
+    edge_target: np.ndarray  # [S * A * B] the edge's target while linked (-1: unlinked)
 
 
 def no_predecessors(n_states: int, n_edges: int) -> Predecessors:
-    """Empty predecessor lists."""
+    """Empty predecessor lists (32-bit where the edges and states allow: half the memory of a
+    wide row, as a stochastic factor makes every row of a node as wide as its widest)."""
+    dtype = np.int32 if max(n_states, n_edges) < 2**31 else np.int64
     return Predecessors(
-        np.full(n_states, -1, dtype=np.int64), np.full(n_edges, -1, dtype=np.int64),
-        np.full(n_edges, -1, dtype=np.int64), np.full(n_edges, -1, dtype=np.int64),
+        np.full(n_states, -1, dtype=dtype), np.full(n_edges, -1, dtype=dtype),
+        np.full(n_edges, -1, dtype=dtype), np.full(n_edges, -1, dtype=np.int32 if n_states < 2**31 else np.int64),
     )
 
 

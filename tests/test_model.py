@@ -815,3 +815,21 @@ def test_factored_model_state_dict_round_trip():
         x.rebuild()
         y.rebuild()
         same_model(x, y, atol=0)
+
+
+def test_actions_with_the_same_parents_share_one_parent_index_and_one_sort():
+    """A node keeps one parent-value array per parent set (MiniGrid's navigation reads every
+    feature under every action: one array, not two per action), and the rows marked through it
+    are the states that agree on those parents, whichever action's use asks."""
+    h = Hierarchy(
+        features={"x": 3, "y": 2}, actions=["a", "b"],
+        nodes=[Task("T", ["x", "y"], ["a", "b"], goal={"x": 2})], root=["T"],
+    )
+    node = NodeModel(FactoredModel(h, 1), "T", GAMMA, V_MAX)
+    arrays = [index for per_comp in node.parent_index for _, index in per_comp] + list(node.reward_index)
+    assert all(index is arrays[0] for index in arrays), "one array for the one parent set {x, y}"
+    for j in range(len(node.actions)):
+        node._mark(j, node._rows_reading(("reward", j), None, node.reward_index[j], 4))
+    rows = node.pending_rows()
+    assert rows.tolist() == [[0, 4], [1, 4]]  # the one state whose parents {x, y} read 4, for each action
+    assert len(node._sorted) == 1  # one sort served both actions
