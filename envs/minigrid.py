@@ -47,20 +47,23 @@ def door_state(door: Any) -> int:
 
 def symbolic_features(
     width: int, height: int, doors: tuple[str, ...], objects: tuple[str, ...], door_rows: bool = False, lockable: bool = True,
+    unseen: tuple[str, ...] = (),
 ) -> dict[str, int]:
     """The features of a symbolic MiniGrid state and their sizes, in order: ``cell`` (of the
     ``n = (W-2) * (H-2)`` cells inside MiniGrid's outer wall), ``dir``, each door's state (open,
     closed, and locked where doors lock), each carriable object's cell (``n`` while carried; a
-    box also ``n + 1`` once toggled away, as MiniGrid replaces a toggled box by its contents)
-    and each door's place: its cell, or with ``door_rows`` (a door in a fixed column) its row.
+    box also ``n + 1`` once toggled away, as MiniGrid replaces a toggled box by its contents;
+    an object in ``unseen`` also a last value while it lies behind a locked door, see
+    :attr:`SymbolicMiniGridEnv.unseen`) and each door's place: its cell, or with ``door_rows`` (a door in a fixed column) its row
+    inside the outer wall.
     Every feature's size multiplies the states a task plans over, hence no outer wall cells
     and a door's row where its column never varies (DoorKey-8x8's tasks: 575,424 states
     instead of 3.2 million over ``y * W + x``)."""
     n = (width - 2) * (height - 2)
-    place = {f"{d}_row": height for d in doors} if door_rows else {f"{d}_cell": n for d in doors}
+    place = {f"{d}_row": height - 2 for d in doors} if door_rows else {f"{d}_cell": n for d in doors}
     return {
         "cell": n, "dir": 4, **{d: 3 if lockable else 2 for d in doors},
-        **{o: n + (2 if o == "box" else 1) for o in objects}, **place,
+        **{o: n + (2 if o == "box" else 1) + (o in unseen) for o in objects}, **place,
     }
 
 
@@ -94,6 +97,12 @@ class SymbolicMiniGridEnv(gym.Env):
     door_rows = False  # the doors stand in fixed columns: their rows are the layout features
     lockable = True  # the doors may be locked (a third door state)
     enumerate_layouts = True  # the scoring covers every layout (else 20 drawn, see scoring_layouts)
+    #: Objects whose cell reads as unseen (their feature's last value) while a door is locked,
+    #: by object and door: an object the agent cannot reach before it opens that door (as
+    #: MiniGrid's own agent cannot see it), so that the tasks before the door do not plan and
+    #: explore once per cell it may lie in. When the door opens, its cell appears, drawn by the
+    #: layout: a stochastic outcome of the toggle, which the model learns like any other.
+    unseen: dict[str, str] = {}
 
     def __init__(self, env_id: str, render_mode: str | None = None, reward: str = "minigrid", **env_kwargs: Any):
         if reward not in REWARDS:
@@ -112,7 +121,10 @@ class SymbolicMiniGridEnv(gym.Env):
         self.n_cells = (self.width - 2) * (self.height - 2)  # the floor inside MiniGrid's outer wall
         self.carried, self.gone = self.n_cells, self.n_cells + 1  # an object's cell feature while carried / toggled away
         self.base.gen_obs = _no_image  # MiniGrid's image observation, which no feature reads: a third of its step
-        self.features = symbolic_features(self.width, self.height, self.doors, self.objects, self.door_rows, self.lockable)
+        self.features = symbolic_features(
+            self.width, self.height, self.doors, self.objects, self.door_rows, self.lockable, tuple(self.unseen),
+        )
+        self._unseen = [(self.objects.index(o), self.doors.index(d), self.features[o] - 1) for o, d in self.unseen.items()]
         self.observation_space = spaces.MultiDiscrete(list(self.features.values()))
         self.action_space = spaces.Discrete(len(self.action_names))
         self._ids = [ACTIONS[a] for a in self.action_names]
@@ -226,7 +238,7 @@ class SymbolicMiniGridEnv(gym.Env):
         self._doors = [doors[d] for d in self.doors]
         self._objects = [objects[o] for o in self.objects]
         where = dict(cells)
-        self._door_cells = [where[d][1] if self.door_rows else self.cell(where[d]) for d in self.doors]
+        self._door_cells = [where[d][1] - 1 if self.door_rows else self.cell(where[d]) for d in self.doors]
         self.layout = Layout(seed, tuple(sorted(cells)))
 
     def _object_value(self, o: Any) -> int:
@@ -238,9 +250,13 @@ class SymbolicMiniGridEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         base = self.base
         pos = base.agent_pos
+        objects = [self._object_value(o) for o in self._objects]
+        for o, d, value in self._unseen:
+            if self._doors[d].is_locked:
+                objects[o] = value
         return np.array(
             [(int(pos[1]) - 1) * (self.width - 2) + int(pos[0]) - 1, int(base.agent_dir), *(door_state(d) for d in self._doors),
-             *(self._object_value(o) for o in self._objects), *self._door_cells],
+             *objects, *self._door_cells],
             dtype=np.int64,
         )
 
@@ -258,6 +274,11 @@ class SymbolicMiniGridEnv(gym.Env):
         object_values = values[2 + n_doors:2 + n_doors + n_objects]
         if values[2 + n_doors + n_objects:] != self._door_cells or sum(v == self.carried for v in object_values) > 1:
             return False
+        for o, d, value in self._unseen:  # unseen: where the layout put it, and only so while its door is locked
+            if (object_values[o] == value) != (door_values[d] == LOCKED):
+                return False
+            if object_values[o] == value:
+                object_values[o] = self.cell(getattr(self.layout, self.objects[o]))
         base, grid = self.base, self.base.grid
         for o in self._objects:  # lift every object, then put each where the state says
             if self._object_value(o) < self.n_cells:
@@ -454,9 +475,9 @@ class MiniGridUnlockEnv(SymbolicMiniGridEnv):
 
     ## Observation Space
 
-    `MultiDiscrete([36, 4, 3, 37, 6])`: `cell` (of the 9x4 cells inside the 11x6 grid's outer
+    `MultiDiscrete([36, 4, 3, 37, 4])`: `cell` (of the 9x4 cells inside the 11x6 grid's outer
     wall), `dir`, `door` (0 open, 1 closed, 2 locked), `key` (its cell, 36 while carried) and
-    the layout feature `door_row` (the door's column is fixed). Forward is blocked by the walls,
+    the layout feature `door_row` (the door's row inside the outer wall; its column is fixed). Forward is blocked by the walls,
     the locked door and the key, so the navigation reads every feature; there are 4 door rows
     and 16 key cells, 64 layouts.
 
@@ -500,7 +521,7 @@ class MiniGridUnlockEnv(SymbolicMiniGridEnv):
 class MiniGridUnlockPickupEnv(SymbolicMiniGridEnv):
     """
     MiniGrid's UnlockPickup as a symbolic `MultiDiscrete` feature vector, with a get key / open
-    door / drop key / get box hierarchy.
+    door / put the key down / get box hierarchy.
 
     ## Description
 
@@ -508,10 +529,12 @@ class MiniGridUnlockPickupEnv(SymbolicMiniGridEnv):
     fetch the key, open the door, put the key down (it can carry one object) and pick up the
     box. Each reset draws the door's row, the key's and the box's cells and the agent's start.
 
-    The hierarchy: `get_key` (ends once the key is carried), `open_door` (ends once the door is
-    open), `drop_key` (with the door open, ends once the key is down) and `get_box` (ends once
-    the box is carried, which ends the episode), each with the navigation fragment and its own
-    action.
+    The hierarchy: `get_key` (navigation and `pickup`, ends once the key is carried),
+    `open_door` (navigation and `toggle`, ends once the door is open), `drop_key` (with the door
+    open: `left`, `right` and `drop`, no step forward, ends once the key is down) and `get_box`
+    (navigation and `pickup`, ends once the box is carried, which ends the episode, or once the
+    key is carried again: `drop_key` then puts it back). `drop_key` turns where `open_door`
+    ended, before the door, and puts the key beside it in the left room, out of the box's way.
 
     ## Action Space
 
@@ -520,12 +543,23 @@ class MiniGridUnlockPickupEnv(SymbolicMiniGridEnv):
 
     ## Observation Space
 
-    `MultiDiscrete([36, 4, 3, 37, 38, 6])`: `cell`, `dir`, `door`, `key` (36 while carried),
+    `MultiDiscrete([36, 4, 3, 37, 39, 4])`: `cell`, `dir`, `door`, `key` (36 while carried),
     `box` (36 while carried, 37 once toggled: MiniGrid replaces a toggled box by its contents,
-    here nothing, and the episode can then only time out) and `door_row`. A key put down can
-    lie anywhere, so the navigation's parents see many key cells: with 4 door rows, 16 key cells
-    and 16 box cells there are about a thousand layouts, and the models grow with those
-    visited. Each task plans over 3.6 million states.
+    here nothing, and the episode can then only time out; 38 while the door is locked) and
+    `door_row`. Each task plans over 2.5 million states; `describe()` counts 15.0 million
+    parent-action pairs. Two choices keep what CSRL must visit small:
+
+    - **The box is unseen behind the locked door** (`unseen = {"box": "door"}`), as MiniGrid's
+      own agent cannot see through it. Seen, its 16 cells would multiply the layouts of
+      `get_key` and `open_door` by 16 (1,024 instead of 64), each explored afresh, since the
+      navigation reads every feature. Unseen, opening the door reveals it: a toggle with 16
+      outcomes, learned like any stochastic one (it widens the rows of `open_door`'s model to
+      16 outcomes, most of this env's memory).
+    - **The key goes down beside the door.** With the navigation in `drop_key`, the key could
+      lie on any cell, each a new parent value of the navigation afterwards: with seed 0,
+      60,000 steps then gave 2% successes in the last 50 episodes. Beside the door it lies on
+      one of two cells per door row. This is the hierarchy's own cost: an agent free to walk
+      could put the key down on its way, a step or two sooner.
 
     ## Rewards
 
@@ -549,14 +583,14 @@ class MiniGridUnlockPickupEnv(SymbolicMiniGridEnv):
 
     ## What CSRL can do with it
 
-    Not yet. Each task plans over 3.6 million states, and a key put down can lie on any cell:
-    every new cell of the key is a new parent value of the navigation, explored afresh. With
-    seed 0, 60,000 steps gave 208 episodes, nearly all timed out (2% of the last 50 reached
-    the box), in 7.3 GB and 170 s. The features cannot be cut per task: a task's parents are
-    the intersection of the features of the tasks an action serves (Theorem 1), so a
-    navigation that left the key out of `get_box` would leave it out of `get_key` too, where
-    it is the target. The env is not registered for CSRL; it is here for its exact scoring and
-    for the baselines on MiniGrid's own observation.
+    Learn it: over 5 seeds the 50-episode success rate reaches 0.95 after 52,684 steps (median;
+    49,380-55,154), in about 6 GB (`docs/RESULTS.md`, "MiniGrid"). After 100,000 steps (seed 0)
+    the deployment policy is 0.0113 short of MiniGrid's optimal return over every start of the
+    20 scored layouts, of which 0.0041 (1.3 steps a start) is the hierarchy's own cost: the
+    fewest steps with each task's actions are 17.38 a start, against 16.08 for an agent free to
+    put the key down on its way. The rest is MiniGrid's step-count reward, which no feature
+    holds (R-MAX's reward on picking up the box is the mean of what it was paid there): with
+    `reward="step_cost"` the same run takes 17.43 steps a start, 0.0042 short in all.
     """
 
     doors = ("door",)
@@ -564,6 +598,7 @@ class MiniGridUnlockPickupEnv(SymbolicMiniGridEnv):
     action_names = ("left", "right", "forward", "pickup", "drop", "toggle")
     door_rows = True
     enumerate_layouts = False
+    unseen = {"box": "door"}
 
     def __init__(self, render_mode: str | None = None, reward: str = "minigrid"):
         super().__init__("MiniGrid-UnlockPickup-v0", render_mode, reward)
@@ -597,7 +632,7 @@ class MiniGridRedBlueDoorsEnv(SymbolicMiniGridEnv):
 
     ## Observation Space
 
-    `MultiDiscrete([40, 4, 2, 2, 6, 6])`: `cell` (of the 10x4 cells inside the 12x6 grid's
+    `MultiDiscrete([40, 4, 2, 2, 4, 4])`: `cell` (of the 10x4 cells inside the 12x6 grid's
     outer wall: the room, its doorways and the corridors beyond them), `dir`, `red_door`,
     `blue_door` (0 open, 1 closed), `red_door_row`, `blue_door_row` (4 rows each: 16 layouts).
 
@@ -664,9 +699,9 @@ class MiniGridKeyCorridorEnv(SymbolicMiniGridEnv):
 
     ## Observation Space
 
-    `MultiDiscrete([5, 4, 3, 3, 6, 6, 3, 3])`: `cell` (of the 5x1 cells inside the outer
+    `MultiDiscrete([5, 4, 3, 3, 6, 6, 1, 1])`: `cell` (of the 5x1 cells inside the outer
     wall), `dir`, `left_door`, `right_door` (0 open, 1 closed, 2 locked), `key`, `ball` (their
-    cells, 5 while carried) and the doors' rows (always 1).
+    cells, 5 while carried) and the doors' rows (always 0: the one row inside the outer wall).
 
     ## Rewards
 
@@ -1054,7 +1089,7 @@ def unlock_metadata() -> dict[str, Any]:
 
 def unlockpickup_features() -> dict[str, int]:
     """The features of UnlockPickup: cell, dir, door, key, box, door_row on the 11x6 grid."""
-    return symbolic_features(11, 6, ("door",), ("key", "box"), door_rows=True)
+    return symbolic_features(11, 6, ("door",), ("key", "box"), door_rows=True, unseen=("box",))
 
 
 def unlockpickup_hierarchy():
@@ -1064,12 +1099,13 @@ def unlockpickup_hierarchy():
     features = unlockpickup_features()
     everything, carried = list(features), features["cell"]
     down = {"not": {"key": carried}}
+    box_or_key = {"any": [{"box": carried}, {"key": carried}]}  # picking the key up again ends get_box unpaid
     return Hierarchy(
         features=features, actions=list(MiniGridUnlockPickupEnv.action_names),
         nodes=[
             *_key_and_door_tasks(features),
-            Task("drop_key", everything, ["drop"], input={"door": OPEN, "key": carried}, goal=down, children=["navigate"]),
-            Task("get_box", everything, ["pickup"], input={"door": OPEN, **down}, goal={"box": carried}, children=["navigate"]),
+            Task("drop_key", everything, ["left", "right", "drop"], input={"door": OPEN, "key": carried}, goal=down),
+            Task("get_box", everything, ["pickup"], input={"door": OPEN, **down}, goal=box_or_key, children=["navigate"]),
             Fragment("navigate", everything, MOVES),
         ],
         root=["get_key", "open_door", "drop_key", "get_box"], r_max=1.0,
@@ -1088,8 +1124,8 @@ def unlockpickup_maxq():
             MaxQTask("root", ["get_key", "open_door", "drop_key", "get_box"]),
             MaxQTask("get_key", [*MOVES, "pickup"], terminal={"key": carried}),
             MaxQTask("open_door", [*MOVES, "toggle"], terminal={"door": OPEN}),
-            MaxQTask("drop_key", [*MOVES, "drop"], terminal={"not": {"key": carried}}),
-            MaxQTask("get_box", [*MOVES, "pickup"], terminal={"box": carried}),
+            MaxQTask("drop_key", ["left", "right", "drop"], terminal={"not": {"key": carried}}),
+            MaxQTask("get_box", [*MOVES, "pickup"], terminal={"any": [{"box": carried}, {"key": carried}]}),
         ],
         r_max=1.0,
     )
@@ -1162,6 +1198,7 @@ def keycorridor_hierarchy():
     features = keycorridor_features()
     everything, carried = list(features), features["cell"]
     down = {"not": {"key": carried}}
+    box_or_key = {"any": [{"box": carried}, {"key": carried}]}  # picking the key up again ends get_box unpaid
     return Hierarchy(
         features=features, actions=list(MiniGridKeyCorridorEnv.action_names),
         nodes=[

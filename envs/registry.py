@@ -24,7 +24,9 @@ import numpy as np
 
 from .exact import TabularMDP
 from .household import HouseholdEnv
-from .minigrid import MiniGridDoorKeyEnv, MiniGridEmptyEnv, MiniGridKeyCorridorEnv, MiniGridRedBlueDoorsEnv, MiniGridUnlockEnv
+from .minigrid import (
+    MiniGridDoorKeyEnv, MiniGridEmptyEnv, MiniGridKeyCorridorEnv, MiniGridRedBlueDoorsEnv, MiniGridUnlockEnv, MiniGridUnlockPickupEnv,
+)
 from .minigrid import exact_optimum as minigrid_optimum
 from .minigrid import optimality_gap as minigrid_gap
 from .pickup_place import PickupPlaceEnv
@@ -62,6 +64,8 @@ class BundledEnv:
     :param slow: learning to the optimum takes long: that test runs under ``-m slow``
     :param slow_predict: every algorithm's ``predict`` on it takes long (DoorKey-8x8: tasks of
         575,424 states, built by each algorithm): that test runs under ``-m slow``
+    :param slow_exact: its exact optimum takes minutes (UnlockPickup's 20 layout models): that
+        test runs under ``-m slow``
     :param goal_states: terminal feature vectors, on which ``predict`` must answer too (where
         the observation space is too large for the shared test to try every vector)
     :param observation_text: the tables' observation column instead of the space itself
@@ -81,6 +85,7 @@ class BundledEnv:
     wrappers: tuple[str, str] | None = None
     gap_tolerance: float = 1e-9
     slow_predict: bool = False
+    slow_exact: bool = False
     learn_steps: int = 20_000
     slow: bool = False
     goal_states: tuple[tuple[int, ...], ...] = ()
@@ -240,18 +245,27 @@ BUNDLED_ENVS: tuple[BundledEnv, ...] = (
     BundledEnv(
         "CSRL/MiniGrid-Unlock-v0", "MiniGrid's Unlock: get the key, open the door (64 layouts)", "minigrid_unlock",
         MiniGridUnlockEnv, max_episode_steps=288, optimum=0.9710, exact_optimum=minigrid_optimum,
-        optimality_gap=minigrid_gap, learn_steps=40_000, slow=True, goal_states=((30, 0, 0, 36, 4),),
+        optimality_gap=minigrid_gap, learn_steps=40_000, slow=True, goal_states=((30, 0, 0, 36, 3),),
         gap_tolerance=0.0005,  # MiniGrid's step-count reward, as DoorKey-6x6's
+    ),
+    BundledEnv(
+        "CSRL/MiniGrid-UnlockPickup-v0", "MiniGrid's UnlockPickup: get the key, open the door, put the key down, get the box",
+        "minigrid_unlockpickup", MiniGridUnlockPickupEnv, max_episode_steps=288, optimum=0.9498, exact_optimum=minigrid_optimum,
+        optimality_gap=minigrid_gap, learn_steps=100_000, slow=True, slow_predict=True, slow_exact=True,
+        goal_states=((14, 0, 0, 3, 36, 2),),
+        # the hierarchy's own cost, 0.0041 (the key put down beside the door), and MiniGrid's step-count
+        # reward (with reward="step_cost", 0.0042 in all): the card
+        gap_tolerance=0.012,
     ),
     BundledEnv(
         "CSRL/MiniGrid-RedBlueDoors-6x6-v0", "MiniGrid's RedBlueDoors: open the red door, then the blue one (16 layouts)",
         "minigrid_redbluedoors", MiniGridRedBlueDoorsEnv, max_episode_steps=720, optimum=0.9841, exact_optimum=minigrid_optimum,
-        optimality_gap=minigrid_gap, learn_steps=20_000, slow=True, goal_states=((6, 0, 0, 0, 1, 1),),
+        optimality_gap=minigrid_gap, learn_steps=20_000, slow=True, goal_states=((6, 0, 0, 0, 0, 0),),
     ),
     BundledEnv(
         "CSRL/MiniGrid-KeyCorridorS3R1-v0", "MiniGrid's KeyCorridorS3R1: a key behind a door, a ball behind a locked one",
         "minigrid_keycorridor", MiniGridKeyCorridorEnv, max_episode_steps=270, optimum=0.95, exact_optimum=minigrid_optimum,
-        optimality_gap=minigrid_gap, learn_steps=2_000, goal_states=((3, 0, 0, 0, 2, 5, 1, 1),),
+        optimality_gap=minigrid_gap, learn_steps=2_000, goal_states=((3, 0, 0, 0, 2, 5, 0, 0),),
         gap_tolerance=0.0067,  # the hierarchy's own cost, 2 steps a start (recursively optimal; the card)
     ),
     BundledEnv(

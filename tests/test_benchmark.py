@@ -119,7 +119,7 @@ def test_every_suite_makes_its_specs():
     from sb3_csrl.benchmark.suites import zoo_entry
 
     assert {name: len(s.envs) for name, s in SUITES.items()} == {
-        "fig6": 1, "fig7": 1, "fig8": 1, "sparse": 5, "scale": 8, "deep": 2, "toytext": 1, "memory": 1, "minigrid": 6}
+        "fig6": 1, "fig7": 1, "fig8": 1, "sparse": 5, "scale": 8, "deep": 2, "toytext": 1, "memory": 1, "minigrid": 7}
     sparse = {(s.env, s.algorithm): s for s in SUITES["sparse"].specs(1, None, None, ["csrl", "csrl_paper"])}
     assert sparse["HouseholdSparse", "csrl"].episodes == 200 and sparse["PickupPlaceSparse", "csrl"].env_kwargs == {"sparse": True}
     assert sparse["PickupPlace", "csrl_paper"].settings == {"goal_directed": False}
@@ -136,6 +136,18 @@ def test_every_suite_makes_its_specs():
 ROWS = [(suite, algo, env.label) for suite, s in SUITES.items() for algo in s.algorithms for env in s.envs]
 
 
+def _row_param(suite: str, algo: str, label: str):
+    """A tabular row on an env whose registry entry says its ``predict`` takes long (DoorKey-8x8
+    and UnlockPickup: tasks of 0.6 and 2.5 million states, GBs built by each algorithm) runs
+    under ``-m slow``; DQN and PPO build a network, whatever the env."""
+    from csrl_envs.registry import BUNDLED_ENVS
+
+    env_id = next(e.env_id for e in SUITES[suite].envs if e.label == label)
+    tabular = SUITES[suite].algorithms[algo].cls not in ("DQN", "PPO")
+    slow = tabular and any(e.id == env_id and e.slow_predict for e in BUNDLED_ENVS)
+    return pytest.param(suite, algo, label, id=f"{suite}/{algo}/{label}", marks=[pytest.mark.slow] if slow else [])
+
+
 def _spec(suite_name: str, algo: str, env_label: str, monkeypatch):
     """The run :meth:`Suite.specs` makes for one row on one env (seed 0). Its ``info`` (optimal
     and random mean returns, 20 s for ``N8``) only sets ``spec.optimal``, which the model never
@@ -150,7 +162,7 @@ def _spec(suite_name: str, algo: str, env_label: str, monkeypatch):
     return spec
 
 
-@pytest.mark.parametrize("suite_name, algo, env_label", ROWS, ids=["/".join(row) for row in ROWS])
+@pytest.mark.parametrize("suite_name, algo, env_label", [_row_param(*row) for row in ROWS])
 def test_every_row_builds_its_model_on_every_env(suite_name, algo, env_label, monkeypatch):
     """Every row of every suite constructs its model on its env as a run does (``make_model``:
     settings, objects resolved, env made with its kwargs and wrapper; DQN and PPO with their rl-zoo

@@ -199,7 +199,7 @@ def test_human_prints_the_ansi_picture(entry, capsys):
 # -- the exact optimum ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("entry", entries())
+@pytest.mark.parametrize("entry", entries(slow_when="slow_exact"))
 def test_the_exact_optimum_is_reproduced(entry):
     """``exact_optimum`` gives the number the tables show, to the decimals they show it."""
     decimals = len(repr(entry.optimum).partition(".")[2])

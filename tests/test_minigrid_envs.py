@@ -164,3 +164,31 @@ def test_an_object_too_many_is_named():
     with pytest.raises(ValueError, match=r"found doors \[\] and objects \[\], but MiniGridEmptyEnv reads doors \['door'\]"):
         env.reset(seed=0)
 
+
+
+def test_the_box_is_unseen_behind_the_locked_door_and_appears_where_the_layout_put_it():
+    """UnlockPickup's ``unseen``: the box's feature is its last value exactly while the door is
+    locked; opening the door shows the layout's box cell, and a state with the box unseen is
+    rebuilt with the box where the layout put it (an unseen box beside an open door is none)."""
+    env = mg.MiniGridUnlockPickupEnv()
+    box = env.features["box"] - 1
+    obs, _ = env.reset(seed=3)
+    assert obs[4] == box and obs[2] == LOCKED
+    layout = env.layout
+    before = (layout.door[0] - 1, layout.door[1])  # facing the door from the left room (dir 0: east)
+    state = [env.cell(before), 0, LOCKED, env.carried, box, layout.door[1] - 1]
+    if env.base.grid.get(*before) is not None:
+        pytest.skip("the cell before the door is taken in this layout")
+    obs, _ = env.reset(options={"layout": layout, "state": state})
+    assert obs.tolist() == state and env.base.grid.get(*layout.box).type == "box"
+    obs, *_ = env.step(env.action_names.index("toggle"))
+    assert env.base.grid.get(*layout.door).is_open and obs[2] == OPEN and obs[4] == env.cell(layout.box)
+    with pytest.raises(ValueError, match="no state of layout"):
+        env.reset(options={"layout": layout, "state": [env.cell(before), 0, OPEN, env.carried, box, layout.door[1] - 1]})
+
+
+def test_drop_key_puts_the_key_beside_the_door():
+    """UnlockPickup's ``drop_key`` has no step forward: wherever it runs, the key goes down on a
+    cell next to the agent, so the navigation after it meets few key cells."""
+    h = mg.unlockpickup_hierarchy()
+    assert list(h.node("drop_key").actions) == ["left", "right", "drop"] and not list(h.node("drop_key").children)

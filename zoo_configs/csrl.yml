@@ -75,6 +75,12 @@ CSRL/MiniGrid-Unlock-v0:
   m: 1
   gamma: 0.99
 
+CSRL/MiniGrid-UnlockPickup-v0:  # within 0.01: the hierarchy's own cost (its card); about 6 GB
+  n_timesteps: 100000
+  policy: 'TabularPolicy'
+  m: 1
+  gamma: 0.99
+
 CSRL/MiniGrid-RedBlueDoors-6x6-v0:
   n_timesteps: 20000
   policy: 'TabularPolicy'

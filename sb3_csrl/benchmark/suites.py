@@ -445,7 +445,8 @@ def minigrid_env(label: str, name: str) -> Env:
 
 MINIGRID = {
     "DoorKey5x5": ("DoorKey-5x5", 20_000), "DoorKey6x6": ("DoorKey-6x6", 40_000), "DoorKey8x8": ("DoorKey-8x8", 300_000),
-    "Unlock": ("Unlock", 40_000), "RedBlueDoors": ("RedBlueDoors-6x6", 30_000), "KeyCorridorS3R1": ("KeyCorridorS3R1", 10_000),
+    "Unlock": ("Unlock", 40_000), "UnlockPickup": ("UnlockPickup", 100_000), "RedBlueDoors": ("RedBlueDoors-6x6", 30_000),
+    "KeyCorridorS3R1": ("KeyCorridorS3R1", 10_000),
 }
 """The ``minigrid`` suite's columns: label -> (MiniGrid's name, the tabular rows' step budget); DQN
 and PPO take the ``n_timesteps`` of their entry for ``MiniGrid-<name>-v0`` in ``zoo_configs/``."""
