@@ -591,6 +591,10 @@ class MiniGridUnlockPickupEnv(SymbolicMiniGridEnv):
     put the key down on its way. The rest is MiniGrid's step-count reward, which no feature
     holds (R-MAX's reward on picking up the box is the mean of what it was paid there): with
     `reward="step_cost"` the same run takes 17.43 steps a start, 0.0042 short in all.
+
+    The baselines: flat R-MAX (`FactoredRMAX(env)`, 6.6 GB) and R-MAXQ run on it; Factored
+    R-MAX and epsilon-greedy inside the tasks with the true DBN (`task_selection="random"`)
+    need more than 17 GB for their models here.
     """
 
     doors = ("door",)

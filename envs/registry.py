@@ -64,6 +64,9 @@ class BundledEnv:
     :param slow: learning to the optimum takes long: that test runs under ``-m slow``
     :param slow_predict: every algorithm's ``predict`` on it takes long (DoorKey-8x8: tasks of
         575,424 states, built by each algorithm): that test runs under ``-m slow``
+    :param too_large_for: algorithm classes whose models of this env do not fit this machine's
+        23 GB beside the test suite (UnlockPickup: Factored R-MAX and epsilon-greedy inside the
+        tasks with the true DBN passed 17 GB): the shared ``predict`` test skips them, naming them
     :param slow_exact: its exact optimum takes minutes (UnlockPickup's 20 layout models): that
         test runs under ``-m slow``
     :param goal_states: terminal feature vectors, on which ``predict`` must answer too (where
@@ -86,6 +89,7 @@ class BundledEnv:
     gap_tolerance: float = 1e-9
     slow_predict: bool = False
     slow_exact: bool = False
+    too_large_for: tuple[str, ...] = ()
     learn_steps: int = 20_000
     slow: bool = False
     goal_states: tuple[tuple[int, ...], ...] = ()
@@ -252,6 +256,7 @@ BUNDLED_ENVS: tuple[BundledEnv, ...] = (
         "CSRL/MiniGrid-UnlockPickup-v0", "MiniGrid's UnlockPickup: get the key, open the door, put the key down, get the box",
         "minigrid_unlockpickup", MiniGridUnlockPickupEnv, max_episode_steps=288, optimum=0.9498, exact_optimum=minigrid_optimum,
         optimality_gap=minigrid_gap, learn_steps=100_000, slow=True, slow_predict=True, slow_exact=True,
+        too_large_for=("FactoredRMAX", "FactoredEpsilonGreedy"),
         goal_states=((14, 0, 0, 3, 36, 2),),
         # the hierarchy's own cost, 0.0041 (the key put down beside the door), and MiniGrid's step-count
         # reward (with reward="step_cost", 0.0042 in all): the card
