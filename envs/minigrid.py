@@ -54,8 +54,8 @@ def symbolic_features(
     closed, and locked where doors lock), each carriable object's cell (``n`` while carried; a
     box also ``n + 1`` once toggled away, as MiniGrid replaces a toggled box by its contents;
     an object in ``unseen`` also a last value while it lies behind a locked door, see
-    :attr:`SymbolicMiniGridEnv.unseen`) and each door's place: its cell, or with ``door_rows`` (a door in a fixed column) its row
-    inside the outer wall.
+    :attr:`SymbolicMiniGridEnv.unseen`) and each door's place: its cell, or with ``door_rows``
+    (a door in a fixed column) its row inside the outer wall.
     Every feature's size multiplies the states a task plans over, hence no outer wall cells
     and a door's row where its column never varies (DoorKey-8x8's tasks: 575,424 states
     instead of 3.2 million over ``y * W + x``)."""
@@ -477,9 +477,9 @@ class MiniGridUnlockEnv(SymbolicMiniGridEnv):
 
     `MultiDiscrete([36, 4, 3, 37, 4])`: `cell` (of the 9x4 cells inside the 11x6 grid's outer
     wall), `dir`, `door` (0 open, 1 closed, 2 locked), `key` (its cell, 36 while carried) and
-    the layout feature `door_row` (the door's row inside the outer wall; its column is fixed). Forward is blocked by the walls,
-    the locked door and the key, so the navigation reads every feature; there are 4 door rows
-    and 16 key cells, 64 layouts.
+    the layout feature `door_row` (the door's row inside the outer wall; its column is fixed).
+    Forward is blocked by the walls, the locked door and the key, so the navigation reads every
+    feature; there are 4 door rows and 16 key cells, 64 layouts.
 
     ## Rewards
 
@@ -1202,7 +1202,6 @@ def keycorridor_hierarchy():
     features = keycorridor_features()
     everything, carried = list(features), features["cell"]
     down = {"not": {"key": carried}}
-    box_or_key = {"any": [{"box": carried}, {"key": carried}]}  # picking the key up again ends get_box unpaid
     return Hierarchy(
         features=features, actions=list(MiniGridKeyCorridorEnv.action_names),
         nodes=[

@@ -223,7 +223,7 @@ def test_predict_is_total_on_every_state(entry, name):
         return
     if name.endswith("_flat") and int(np.prod(env.observation_space.nvec)) > ENUMERATE_UP_TO:
         pytest.skip("flat planning is over the joint space: only on the small envs")
-    if cls.__name__ in entry.too_large_for and not name.endswith("_flat"):
+    if cls.__name__ in entry.too_large_for:
         pytest.skip(f"{cls.__name__}'s models of {entry.id} do not fit this machine (the entry's too_large_for)")
     model = cls(env, seed=0, **settings)
     states = states_to_try(entry, env.observation_space)
