@@ -1,11 +1,12 @@
 """What every tabular, model-based algorithm of this package shares as an SB3 ``BaseAlgorithm``.
 
 :class:`TabularModelBased` owns the SB3 plumbing of CSRL, its baselines and R-MAXQ: the
-environment checks (one stream of experience), the learning loop (act, step, observe, with
+environment checks, the learning loop over a VecEnv of any ``n_envs`` (act, step, observe, with
 SB3's callbacks, progress bar and logger), ``predict`` through :class:`TabularPolicy`, the
 atomic ``save`` and a ``load`` that refuses foreign or truncated zips. A subclass builds its
-learner in ``_setup_model`` as ``self.core``: an object with ``act(state)``,
-``observe(state, action, reward, next_state, terminated, episode_end)``,
+learner in ``_setup_model`` as ``self.core``: an object with ``act_all(states)`` (one action per
+env, all from the same model), ``observe(state, action, reward, next_state, terminated,
+episode_end, env)``,
 ``greedy_actions(states)`` (the exploring policy), ``deployed_actions(states)`` (the
 deployment policy), ``stats()``, ``rng`` and ``state_dict`` / ``load_state_dict``.
 """
@@ -241,10 +242,10 @@ class _CheckObservations(gym.Wrapper):
 
 
 class TabularModelBased(BaseAlgorithm):
-    """Base of the tabular model-based algorithms: one env, a ``core`` learner, exact saves.
+    """Base of the tabular model-based algorithms: a ``core`` learner fed by every env, exact saves.
 
     :param policy: the policy alias (``"TabularPolicy"``), or the env when ``env`` is omitted
-    :param env: the environment (gymnasium env, VecEnv with one env, or registered id)
+    :param env: the environment (gymnasium env, VecEnv with any number of envs, or registered id)
     :param m: exploration threshold: visits before a pair is known
     :param gamma: discount factor, in (0, 1)
     """
@@ -280,8 +281,6 @@ class TabularModelBased(BaseAlgorithm):
         tensorboard_log = check_folder("tensorboard_log", tensorboard_log)
         if isinstance(env, str):
             env = gym.make(env)  # no render mode: learning never renders (SB3 would ask for "rgb_array")
-        if isinstance(env, VecEnv) and env.num_envs > 1:
-            raise ValueError(self._multi_env_message(env.num_envs))
         super().__init__(
             policy,
             env,
@@ -290,11 +289,9 @@ class TabularModelBased(BaseAlgorithm):
             tensorboard_log=tensorboard_log,
             verbose=verbose,
             device=device,
-            support_multi_env=True,  # checked here, with a clearer message
+            support_multi_env=True,  # one model learns from every env's transitions
             seed=seed,
         )
-        if self.env is not None and self.n_envs > 1:
-            raise ValueError(self._multi_env_message(self.n_envs))
         self.m = int(m)
         self.gamma = float(gamma)
         self._rng_state: dict[str, Any] | None = None
@@ -322,19 +319,24 @@ class TabularModelBased(BaseAlgorithm):
             env = _CheckObservations(env)
         return BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
 
-    @classmethod
-    def _multi_env_message(cls, n: int) -> str:
-        return (
-            f"{cls.display_name} learns one tabular model from a single stream of experience, but got a VecEnv "
-            f"with {n} environments; pass a single env (or a VecEnv with num_envs=1)"
-        )
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """SB3's ``set_env``, with any number of envs: the model does not depend on how many
+        streams feed it. With another number than before, every env starts a new episode
+        (the running tasks were the old envs'), whatever ``force_reset`` says."""
+        env = self._wrap_env(env, self.verbose)
+        if env.num_envs != self.n_envs:
+            self.n_envs = env.num_envs  # SB3 asserts the count is unchanged
+            force_reset = True
+        super().set_env(env, force_reset)
+        if force_reset:
+            self._reset_executions()
 
     def _check_env_given(self, setting_up: bool) -> None:
         """A new model needs an environment (one without comes from ``load``)."""
         if setting_up and self.env is None:
             raise ValueError(
                 f"{type(self).__name__} needs an environment: {type(self).__name__}(env) with a gymnasium env, a VecEnv "
-                f"with one env or a registered id (a model without an env comes from {type(self).__name__}.load)"
+                f"or a registered id (a model without an env comes from {type(self).__name__}.load)"
             )
 
     def _env_seed(self) -> int | None:
@@ -369,8 +371,7 @@ class TabularModelBased(BaseAlgorithm):
         chosen, and have the next ``learn`` reset the env (the episode in flight, and a
         ``Monitor`` that may need a reset, are abandoned)."""
         self.core.restore_acting_state(before)
-        if hasattr(self.core, "reset_tasks"):
-            self.core.reset_tasks()
+        self._reset_executions()
         self._last_obs = None
 
     def _step_failed(self, message: str) -> ValueError:
@@ -440,50 +441,69 @@ class TabularModelBased(BaseAlgorithm):
                 f"{type(self).__name__}.learn() needs an environment: pass env= to {type(self).__name__}(...) or load(...), "
                 f"or call set_env(env)"
             )
-        if (reset_num_timesteps or self._last_obs is None) and hasattr(self.core, "reset_tasks"):
-            self.core.reset_tasks()  # the env is about to be reset: no task is running
+        if self._last_obs is not None and len(self._last_obs) != self.n_envs:
+            self._last_obs = None  # the episodes in flight were another number of envs': start new ones
+        if reset_num_timesteps or self._last_obs is None:
+            self._reset_executions()  # the envs are about to be reset: no task is running
         tb_log_name = tb_log_name or type(self).__name__
         total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         callback.on_training_start(locals(), globals())
         env, core = self.env, self.core
+        n_envs = env.num_envs
+        envs = range(n_envs)
+        what = [self._what("the observation", i, n_envs) for i in envs]  # how an error names each env's observations
+        what_next = [self._what("the next observation", i, n_envs) for i in envs]
         obs = self._last_obs
         last_dump = self._episode_num
         with DeferredInterrupt() as whole:
             while self.num_timesteps < total_timesteps:
-                state = self._observed(obs[0], "the observation")
+                # one VecEnv step: every env acts on the same model, then the n_envs transitions
+                # are checked and counted in env index order (the next act_all re-plans once)
+                states = [self._observed(obs[i], what[i]) for i in envs]
                 self._before_step()
                 before = core.acting_state()
-                try:  # from "action chosen" to "transition checked": a failure records nothing
-                    action = core.act(state)
-                    new_obs, rewards, dones, infos = env.step(np.array([action]))
-                    done = bool(dones[0])
-                    info = infos[0]
-                    next_state = self._observed(info["terminal_observation"] if done else new_obs[0], "the next observation")
-                    reward = self._observed_reward(rewards[0])
+                try:  # from "actions chosen" to "transitions checked": a failure records nothing
+                    actions = core.act_all(states)
+                    new_obs, rewards, dones, infos = env.step(np.array(actions))
+                    next_states = [self._observed(infos[i]["terminal_observation"] if dones[i] else new_obs[i], what_next[i]) for i in envs]
+                    checked = [self._observed_reward(rewards[i]) for i in envs]
                 except ObservationError as e:
                     self._abandon_step(before)
                     raise self._step_failed(str(e)) from None
                 except BaseException:
                     self._abandon_step(before)
                     raise
-                terminated = done and not info.get("TimeLimit.truncated", False)
                 with whole:  # the step's bookkeeping is done whole: a Ctrl-C waits for its end
-                    core.observe(state, action, reward, next_state, terminated, done)
-                    self.num_timesteps += 1
+                    for i in envs:
+                        done = bool(dones[i])
+                        terminated = done and not infos[i].get("TimeLimit.truncated", False)
+                        core.observe(states[i], actions[i], checked[i], next_states[i], terminated, done, i)
+                    self.num_timesteps += n_envs
                     self._last_obs = obs = new_obs
                     self._update_info_buffer(infos, dones)
                     self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-                    self._episode_num += done
+                    episodes_before = self._episode_num
+                    self._episode_num += int(np.count_nonzero(dones))
                 callback.update_locals(locals())
                 if not callback.on_step():
                     break
-                if done and log_interval is not None and self._episode_num % log_interval == 0:
+                if log_interval is not None and self._episode_num // log_interval != episodes_before // log_interval:
                     self.dump_logs()
                     last_dump = self._episode_num
         if self._episode_num != last_dump or self._episode_num == 0:
             self.dump_logs()
         callback.on_training_end()
         return self
+
+    @staticmethod
+    def _what(what: str, i: int, n_envs: int) -> str:
+        """How an error names an observation: ``"the observation"``, or of which env."""
+        return what if n_envs == 1 else f"{what} of env {i}"
+
+    def _reset_executions(self) -> None:
+        """Every env starts a new episode: forget the running tasks, one execution per env."""
+        if hasattr(self.core, "reset_tasks"):
+            self.core.reset_tasks(self.n_envs)
 
     def dump_logs(self) -> None:
         """Write the logger's figures (SB3's public hook; rl-zoo's LogEveryNTimesteps calls it)."""

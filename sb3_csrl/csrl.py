@@ -56,7 +56,7 @@ class CSRL(TabularModelBased):
     the episode ends, so CSRL is R-MAX, or Factored R-MAX given ``dbn=``).
 
     :param policy: the policy class or alias (``"TabularPolicy"``), or the env when ``env`` is omitted
-    :param env: the environment (gymnasium env, VecEnv with one env, or registered id)
+    :param env: the environment (gymnasium env, VecEnv with any number of envs, or registered id)
     :param m: exploration threshold: transitions seen before a parent-action pair is known
     :param gamma: discount factor, in (0, 1)
     :param r_max: largest one-step reward (default: the hierarchy's ``r_max``)
@@ -112,7 +112,7 @@ class CSRL(TabularModelBased):
     :param _init_setup_model: build the model at construction (SB3's ``load`` passes False)
     """
 
-    format_version = 4  # saved as ``csrl_format_version``; 2: termination learned per landing value, 3: parent learning, 4: goal-directed reach
+    format_version = 5  # saved as ``csrl_format_version``; 2: termination learned per landing value, 3: parent learning, 4: goal-directed reach, 5: running tasks per env
     min_format_version = 2
 
     def __init__(

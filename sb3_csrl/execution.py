@@ -8,12 +8,17 @@ child tasks, planned by its :class:`NodeModel`). A parent (the root or a composi
 selects its next child as its task-selection mode says (:data:`sb3_csrl.smdp.SELECTION_MODES`:
 the task-selection SMDP of Algorithms 2 and 3, SMDP-RMAX, uniformly at random, a fixed
 order, or the one child whose input set holds).
+
+With several environments (a VecEnv of ``n_envs``), each has its own :class:`Execution`
+(running tasks, their returns so far, the stuck watch of its leaf) and all share one model:
+:meth:`CSRLCore.act_all` chooses every env's action from the same model version, and
+:meth:`CSRLCore.observe` counts the envs' transitions in env index order.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -47,6 +52,27 @@ class TaskRun:
     ret: float = 0.0
     discount: float = 1.0
     duration: int = 0
+
+
+@dataclass
+class Execution:
+    """One environment's place in the hierarchy: the running tasks (a root child down to a
+    leaf task), one :class:`TaskRun` each, and the stuck watch of its leaf task (which leaf,
+    at which of this env's steps it last learned something, how many known changes the
+    leaf's node had then). The model is shared; this is all an env keeps of its own."""
+
+    stack: list[str] = field(default_factory=list)
+    runs: list[TaskRun] = field(default_factory=list)
+    watch_leaf: str | None = None
+    watch_step: int = 0
+    watch_changes: int = 0
+    touched: bool = False  # this env's transitions changed rows of its leaf task since the last watch
+    steps: int = 0  # this env's transitions, the stuck watch's clock
+
+    def clear(self) -> None:
+        """Forget the running tasks (a new episode starts elsewhere); the watch's clock goes on."""
+        self.stack.clear()
+        self.runs.clear()
 
 
 class CSRLCore:
@@ -189,17 +215,18 @@ class CSRLCore:
         )
         self._deployed: tuple[tuple[int, ...], CSRLCore] | None = None  # see deployed()
         self._loads = 0  # bumped by load_state_dict
-        self.stack: list[str] = []  # running tasks, from a root child down to a leaf task
-        self._runs: list[TaskRun] = []  # one per running task
+        self.executions = [Execution()]  # one per environment: see reset_tasks(n_envs)
         self.stuck_patience = stuck_patience
         self.threshold_raises = 0
-        self._watch_leaf: str | None = None
-        self._watch_step = 0
-        self._watch_changes = 0
+
+    @property
+    def stack(self) -> list[str]:
+        """The first environment's running tasks, from a root child down to a leaf task."""
+        return self.executions[0].stack
 
     @property
     def current(self) -> str | None:
-        """The leaf task running now (``None`` between tasks)."""
+        """The leaf task running now in the first environment (``None`` between tasks)."""
         return self.stack[-1] if self.stack else None
 
     # -- acting and learning -----------------------------------------------------------------
@@ -213,31 +240,54 @@ class CSRLCore:
     def _select(self, parent: str, state: Sequence[int]) -> str | None:
         return self.selections[parent].choose(tuple(int(v) for v in state))
 
-    def act(self, state: Sequence[int]) -> int:
-        """Action for the real current state (Algorithm 1, lines 18-24)."""
+    def act(self, state: Sequence[int], env: int = 0) -> int:
+        """Action for environment ``env``'s real current state (Algorithm 1, lines 18-24)."""
+        return self.act_all([state], [env])[0]
+
+    def act_all(self, states: Sequence[Sequence[int]], envs: Sequence[int] | None = None) -> list[int]:
+        """Actions for several environments' states (``envs``: their indices, default 0, 1, ...),
+        all from the same model version: every env's tasks are selected first, then the stuck
+        watch may raise a leaf's threshold, then every env's action is chosen. With one env
+        that is :meth:`act`'s order, select, watch, act (Algorithm 1, lines 18-24)."""
         if self.planning == "global":
-            return self._explore_or_act(self.nodes["root"], state)
-        while self.stack and self._goal_holds(self.stack[-1], state):
-            self._end_task(state)  # the task reached its goal: its parent selects again
-        while not self.stack or self.stack[-1] not in self.nodes:
-            parent = self.stack[-1] if self.stack else "root"
+            node = self.nodes["root"]
+            return [self._explore_or_act(node, state) for state in states]
+        if len(states) == 1:  # one env: the same steps without the lists
+            state, ex = states[0], self.executions[0 if envs is None else envs[0]]
+            leaf = self._start_tasks(state, ex)
+            node = self.nodes[leaf]
+            node.plan()
+            self._watch_progress(ex, leaf, node, state)
+            return [self._explore_or_act(node, state)]
+        envs = range(len(states)) if envs is None else envs
+        leaves = [self._start_tasks(state, self.executions[i]) for state, i in zip(states, envs)]
+        for leaf, i, state in zip(leaves, envs, states):
+            node = self.nodes[leaf]
+            node.plan()
+            self._watch_progress(self.executions[i], leaf, node, state)
+        return [self._explore_or_act(self.nodes[leaf], state) for leaf, state in zip(leaves, states)]
+
+    def _start_tasks(self, state: Sequence[int], ex: Execution) -> str:
+        """End the tasks whose goal holds and select new ones down to a leaf task (Algorithm 1,
+        lines 18-21): the leaf task that acts in ``state``."""
+        while ex.stack and self._goal_holds(ex.stack[-1], state):
+            self._end_task(ex, state)  # the task reached its goal: its parent selects again
+        while not ex.stack or ex.stack[-1] not in self.nodes:
+            parent = ex.stack[-1] if ex.stack else "root"
             child = self._select(parent, state)
             if child is None:
-                if not self.stack:
+                if not ex.stack:
                     names = self.hierarchy.feature_names
                     raise ValueError(
                         f"no root task can start in state {dict(zip(names, [int(v) for v in state]))}: for each of "
                         f"{self.hierarchy.root}, its input set excludes the state, its goal holds there or none of its "
                         f"children can start; the root tasks must cover the states an episode visits"
                     )
-                self._end_task(state)  # no child of this composite task can start: it is over
+                self._end_task(ex, state)  # no child of this composite task can start: it is over
                 continue
-            self.stack.append(child)
-            self._runs.append(TaskRun(tuple(int(v) for v in state)))
-        node = self.nodes[self.stack[-1]]
-        node.plan()
-        self._watch_progress(self.stack[-1], node)
-        return self._explore_or_act(node, state)
+            ex.stack.append(child)
+            ex.runs.append(TaskRun(tuple(int(v) for v in state)))
+        return ex.stack[-1]
 
     def _explore_or_act(self, node: NodeModel, state: Sequence[int]) -> int:
         """The node's greedy action; under epsilon-greedy a random one of its actions with
@@ -247,34 +297,41 @@ class CSRLCore:
         return node.act(state)
 
     def acting_state(self) -> tuple[Any, ...]:
-        """What :meth:`act` may change besides the running tasks: the generator's state (only
-        where acting draws: epsilon-greedy exploration, random task selection) and the stuck
-        watch's counters. :meth:`restore_acting_state` puts them back after a failed step."""
-        return (self.rng.bit_generator.state if self.draws else None, self._watch_leaf, self._watch_step, self._watch_changes)
+        """What :meth:`act_all` may change besides the running tasks: the generator's state
+        (only where acting draws: epsilon-greedy exploration, random task selection) and every
+        env's stuck watch. :meth:`restore_acting_state` puts them back after a failed step."""
+        watches = tuple((ex.watch_leaf, ex.watch_step, ex.watch_changes, ex.touched) for ex in self.executions)
+        return (self.rng.bit_generator.state if self.draws else None, watches)
 
     def restore_acting_state(self, saved: tuple[Any, ...]) -> None:
-        """Undo :meth:`act`'s draws and watch counters (a step that failed records nothing; a
+        """Undo :meth:`act_all`'s draws and watch counters (a step that failed records nothing; a
         threshold raised by :meth:`_watch_progress` stands: the steps before it earned it)."""
-        rng_state, self._watch_leaf, self._watch_step, self._watch_changes = saved
+        rng_state, watches = saved
+        for ex, watch in zip(self.executions, watches):
+            ex.watch_leaf, ex.watch_step, ex.watch_changes, ex.touched = watch
         if rng_state is not None:
             self.rng.bit_generator.state = rng_state
 
-    def reset_tasks(self) -> None:
-        """Forget the running tasks (a new episode starts elsewhere)."""
-        self.stack.clear()
-        self._runs.clear()
+    def reset_tasks(self, n_envs: int | None = None) -> None:
+        """Forget every env's running tasks (new episodes start elsewhere); with ``n_envs``
+        other than the current number of envs, start that many new executions."""
+        if n_envs is not None and n_envs != len(self.executions):
+            self.executions = [Execution() for _ in range(n_envs)]
+        for ex in self.executions:
+            ex.clear()
 
-    def _end_task(self, state: Sequence[int], ended: bool = False) -> None:
-        """Pop the innermost running task; SMDP-RMAX counts the execution (start, discounted
-        return, duration, end) for the parent that selected it."""
-        child = self.stack.pop()
-        run = self._runs.pop()
+    def _end_task(self, ex: Execution, state: Sequence[int], ended: bool = False) -> None:
+        """Pop the innermost running task of ``ex``; SMDP-RMAX counts the execution (start,
+        discounted return, duration, end) for the parent that selected it."""
+        child = ex.stack.pop()
+        run = ex.runs.pop()
         if self.task_selection == "smdp_rmax" and run.duration > 0:
-            parent = self.stack[-1] if self.stack else "root"
+            parent = ex.stack[-1] if ex.stack else "root"
             self.selections[parent].record(run.start, child, run.ret, run.duration, tuple(int(v) for v in state), ended)
 
-    def _watch_progress(self, leaf: str, node: NodeModel) -> None:
-        """Raise a leaf's threshold when it runs ``stuck_patience`` steps and learns nothing.
+    def _watch_progress(self, ex: Execution, leaf: str, node: NodeModel, state: Sequence[int]) -> None:
+        """Raise a leaf's threshold when it runs ``stuck_patience`` of its env's steps without
+        progress (below).
 
         A running task whose model stops changing while its goal is not reached believes the
         goal unreachable (every reachable pair known, none leading there): with m=1 in a
@@ -284,11 +341,22 @@ class CSRLCore:
         """
         if self.stuck_patience is None:
             return
-        if leaf != self._watch_leaf or node.known_changes != self._watch_changes:
-            self._watch_leaf, self._watch_step, self._watch_changes = leaf, self.steps, node.known_changes
-        elif self.steps - self._watch_step > self.stuck_patience and node.m_local < self.model.m + MAX_THRESHOLD_RAISES:
+        # Progress: the leaf's known pairs changed through this env's own transitions (with one
+        # env, every change). With several envs the others' learning elsewhere in the task must
+        # not hide that this env is stuck, and their reaching its frontier first must not make it
+        # look stuck: a goal-directed leaf's model still seeing a way from this env's state to
+        # the goal or to an unknown pair (reach > 0) is progress too.
+        own = ex.touched and node.known_changes != ex.watch_changes
+        if len(self.executions) > 1 and node.goal_directed and not own:
+            own = node.reach[node.state_index(state)] > node.reach_slack
+        ex.touched = False
+        if leaf != ex.watch_leaf or own:
+            ex.watch_leaf, ex.watch_step, ex.watch_changes = leaf, ex.steps, node.known_changes
+            return
+        ex.watch_changes = node.known_changes
+        if ex.steps - ex.watch_step > self.stuck_patience and node.m_local < self.model.m + MAX_THRESHOLD_RAISES:
             self.raise_threshold(leaf)
-            self._watch_step, self._watch_changes = self.steps, node.known_changes
+            ex.watch_step, ex.watch_changes = ex.steps, node.known_changes
 
     def raise_threshold(self, leaf: str) -> None:
         """One more sample before a pair is known in task ``leaf`` (:meth:`NodeModel.raise_threshold`);
@@ -296,27 +364,36 @@ class CSRLCore:
         self.nodes[leaf].raise_threshold()
         self.threshold_raises += 1
 
-    def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool, episode_end: bool) -> None:
-        """Learn from one real transition (Algorithm 1, lines 25-28)."""
+    def observe(
+        self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool, episode_end: bool,
+        env: int = 0,
+    ) -> None:
+        """Learn from one real transition of environment ``env`` (Algorithm 1, lines 25-28)."""
+        ex = self.executions[env]
+        leaf = self.nodes.get(ex.stack[-1]) if ex.stack else None
+        marks = leaf.marks if leaf is not None else 0
         self.model.observe(state, action, reward, next_state, terminated)
+        if leaf is not None and leaf.marks != marks:
+            ex.touched = True  # for the stuck watch: this env's own experience reached its task
         self.steps += 1
-        for run in self._runs:  # each running task's discounted return and duration
+        ex.steps += 1
+        for run in ex.runs:  # each running task's discounted return and duration
             run.ret += run.discount * reward
             run.discount *= self.gamma
             run.duration += 1
         if episode_end:
-            while self.stack:
+            while ex.stack:
                 if terminated:
-                    self._end_task(next_state, ended=True)  # the episode ended inside the task
+                    self._end_task(ex, next_state, ended=True)  # the episode ended inside the task
                 else:
-                    self.stack.pop()  # cut off by a time limit: not a completed execution
-                    self._runs.pop()
-            self._watch_leaf = None
+                    ex.stack.pop()  # cut off by a time limit: not a completed execution
+                    ex.runs.pop()
+            ex.watch_leaf = None
         elif self.planning != "global":
             # tasks whose goal the step reached end here, with the transition that reached it
             # (not on the next act: a step that then fails must leave the executions as they were)
-            while self.stack and self._goal_holds(self.stack[-1], next_state):
-                self._end_task(next_state)
+            while ex.stack and self._goal_holds(ex.stack[-1], next_state):
+                self._end_task(ex, next_state)
 
     # -- the query path (predict): reads the learner, changes nothing it keeps ------------------
 
@@ -451,10 +528,13 @@ class CSRLCore:
             out[f"threshold.{name}"] = th.tensor(node.m_local)
             out[f"pending.{name}"] = th.from_numpy(node.pending_rows())
         names = self._stack_names()
-        out["stack"] = th.tensor([names.index(n) for n in self.stack], dtype=th.int64)
+        # every env's running tasks, one after the other (stack.depths: how many each)
+        out["stack"] = th.tensor([names.index(n) for ex in self.executions for n in ex.stack], dtype=th.int64)
+        out["stack.depths"] = th.tensor([len(ex.stack) for ex in self.executions], dtype=th.int64)
         F = len(self.hierarchy.features)
-        out["runs.start"] = th.tensor([list(r.start) for r in self._runs], dtype=th.int64).reshape(-1, F)
-        out["runs.progress"] = th.tensor([[r.ret, r.discount, float(r.duration)] for r in self._runs], dtype=th.float64).reshape(-1, 3)
+        runs = [r for ex in self.executions for r in ex.runs]
+        out["runs.start"] = th.tensor([list(r.start) for r in runs], dtype=th.int64).reshape(-1, F)
+        out["runs.progress"] = th.tensor([[r.ret, r.discount, float(r.duration)] for r in runs], dtype=th.float64).reshape(-1, 3)
         for parent, selection in self.selections.items():
             if hasattr(selection, "state_arrays"):
                 for key, value in selection.state_arrays().items():
@@ -467,7 +547,7 @@ class CSRLCore:
         :meth:`state_dict` does not write, non-finite values, a reach outside [0, 1], a
         threshold below ``m``, a running task that is not one, negative step counts."""
         known = {f"{kind}.{name}" for kind in ("values", "reach", "threshold", "pending") for name in self.nodes}
-        known |= {"stack", "runs.start", "runs.progress", "steps"}  # what state_dict writes besides model.* and smdp.*
+        known |= {"stack", "stack.depths", "runs.start", "runs.progress", "steps"}  # what state_dict writes besides model.* and smdp.*
         for key in state:
             if key not in known and not key.startswith(("model.", "smdp.")):
                 raise ValueError(f"{key}: not part of a {self.hierarchy.root} CSRL state (saved with another hierarchy or algorithm)")
@@ -478,6 +558,10 @@ class CSRLCore:
             if f"threshold.{name}" in state:
                 check_saved(f"threshold.{name}", state[f"threshold.{name}"].numpy(), self.model.m, integer=True)
         check_saved("stack", state["stack"].numpy(), 0, len(self._stack_names()) - 1, integer=True)
+        if "stack.depths" in state:
+            depths = check_saved("stack.depths", state["stack.depths"].numpy(), 0, integer=True)
+            if depths.ndim != 1 or depths.size == 0 or int(depths.sum()) != state["stack"].numel():
+                raise ValueError(f"stack.depths: {depths.tolist()} does not split the {state['stack'].numel()} running tasks saved in 'stack'")
         check_saved("steps", state["steps"].numpy(), 0, integer=True)
         if "runs.progress" in state:
             check_saved("runs.progress", state["runs.progress"].numpy())
@@ -509,11 +593,16 @@ class CSRLCore:
                 node.mark_pending(state[f"pending.{name}"].numpy())
         self._loads += 1
         names = self._stack_names()
-        self.stack = [names[i] for i in state["stack"].tolist()]
+        stack = [names[i] for i in state["stack"].tolist()]
         if "runs.start" in state:
-            self._runs = [TaskRun(tuple(s), p[0], p[1], int(p[2])) for s, p in zip(state["runs.start"].tolist(), state["runs.progress"].tolist())]
+            runs = [TaskRun(tuple(s), p[0], p[1], int(p[2])) for s, p in zip(state["runs.start"].tolist(), state["runs.progress"].tolist())]
         else:
-            self._runs = [TaskRun(()) for _ in self.stack]
+            runs = [TaskRun(()) for _ in stack]
+        depths = state["stack.depths"].tolist() if "stack.depths" in state else [len(stack)]  # saved before n_envs: one env
+        self.executions, at = [], 0
+        for depth in depths:
+            self.executions.append(Execution(stack[at:at + depth], runs[at:at + depth]))
+            at += depth
         for parent, selection in self.selections.items():
             prefix = f"smdp.{parent}."
             arrays = {k[len(prefix):]: v.numpy() for k, v in state.items() if k.startswith(prefix)}

@@ -38,7 +38,7 @@ class FactoredRMAX(CSRL):
     """Factored R-MAX: R-MAX over a given DBN (every feature a component, parents from the DBN).
 
     :param policy: the policy alias (``"TabularPolicy"``), or the env when ``env`` is omitted
-    :param env: the environment (gymnasium env, VecEnv with one env, or registered id)
+    :param env: the environment (gymnasium env, VecEnv with any number of envs, or registered id)
     :param dbn: action name -> {feature name -> parent feature names} (default: the DBN the
         env carries); see :class:`sb3_csrl.Hierarchy` for the format. On pickup and place,
         ``dbn=csrl_envs.pickup_place.diuk_dbn()`` is the looser DBN Diuk, Cohen & Littman

@@ -618,6 +618,7 @@ class NodeModel:
         self.learned_termination = learned_termination  # False: the root goal says when episodes end
         self.m_local = model.m  # this node's threshold; raised when the node is stuck (see raise_threshold)
         self.known_changes = 0  # rows that switched between known and unknown, ever
+        self.marks = 0  # count changes that reached this node's rows (the stuck watch tells whose they were)
         self.model = model
         self.name = name
         self.gamma = gamma
@@ -785,6 +786,7 @@ class NodeModel:
 
     def _mark(self, j: int, states: np.ndarray) -> None:
         if len(states):
+            self.marks += 1
             rows = self._pending[j]
             rows.append(states)
             if len(rows) > 64:  # a node not planned for long: keep its marks one array, at most its states

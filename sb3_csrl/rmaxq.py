@@ -379,6 +379,12 @@ class RMAXQCore:
     def restore_acting_state(self, saved: None) -> None:
         """See :meth:`acting_state`."""
 
+    def act_all(self, states: Sequence[Sequence[int]], envs: Sequence[int] | None = None) -> list[int]:
+        """Actions for several environments' states. R-MAXQ keeps nothing per env (every step
+        descends from the root), and acting only caches solves of the counts: every env's
+        action comes from the same model."""
+        return [self.act(state) for state in states]
+
     def act(self, state: Sequence[int]) -> int:
         """The hierarchically greedy primitive action in ``state``: from the root, descend greedy children.
 
@@ -414,9 +420,13 @@ class RMAXQCore:
             f"the root a child that applies there (a primitive action, or a task not terminal there)"
         )
 
-    def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool, episode_end: bool = False) -> None:
-        """Count one real transition in every model of the action (one per feature set of the
-        tasks that execute it); a pair that becomes known invalidates the models that used it."""
+    def observe(
+        self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool, episode_end: bool = False,
+        env: int = 0,
+    ) -> None:
+        """Count one real transition (of any env: nothing is kept per env) in every model of the
+        action (one per feature set of the tasks that execute it); a pair that becomes known
+        invalidates the models that used it."""
         self.flat_one(state)
         if not terminated:
             self.flat_one(next_state)
@@ -875,7 +885,7 @@ class RMAXQ(TabularModelBased):
     ``learn`` refuses to act there (the env should have ended the episode).
 
     :param policy: the policy class or alias (``"TabularPolicy"``), or the env when ``env`` is omitted
-    :param env: the environment (gymnasium env, VecEnv with one env, or registered id)
+    :param env: the environment (gymnasium env, VecEnv with any number of envs, or registered id)
     :param m: visits after which a (state, primitive action) pair is known (5, as in the paper's comparison)
     :param gamma: discount factor, in (0, 1)
     :param r_max: largest one-step reward (default: the hierarchy's ``r_max``)

@@ -359,3 +359,32 @@ def test_env_infos_adds_an_env_the_stored_file_lacks(tmp_path):
     infos = env_infos(suite, str(tmp_path))
     assert asked == ["New"] and infos["New"].optimal == 2.0 and infos["Old"].optimal == 1.0
     assert set(json.loads((tmp_path / "toy_envs.json").read_text())) == {"Old", "New"}
+
+
+def test_n_envs_runs_the_tabular_rows_on_that_many_envs(tmp_path):
+    """``--n-envs 4``: the CSRL row learns from 4 envs (its steps a multiple of 4, its episodes
+    from every env) and its optimality check lands on the first count at or after each 100."""
+    assert main(["--suite", "fig6", "--seeds", "1", "--episodes", "6", "--algorithms", "csrl", "--n-envs", "4", "--no-progress",
+                 "--out", str(tmp_path)]) == 0
+    runs = pd.read_csv(tmp_path / "fig6_runs.csv")
+    assert list(runs["n_envs"]) == [4] and runs["steps"].iloc[0] % 4 == 0
+    (stored,) = [json.load(open(os.path.join(root, f))) for root, _, files in os.walk(tmp_path / "runs") for f in files if f.endswith(".json")]
+    assert stored["spec"]["n_envs"] == 4 and len(stored["episodes"]["return"]) >= 6  # the last step may end several
+    with pytest.raises(SystemExit):
+        main(["--suite", "fig6", "--n-envs", "0", "--out", str(tmp_path)])
+
+
+def test_the_vec_row_runs_csrl_with_ppos_envs_and_n_envs_leaves_dqn_and_ppo_alone(monkeypatch):
+    specs = {s.algorithm: s for s in _deep_specs(monkeypatch, n_envs=2) if s.env == "PickupPlace"}
+    assert specs["csrl_vec"].n_envs == specs["ppo"].n_envs == 8  # rl-zoo's PPO entry: 8 envs
+    assert specs["csrl"].n_envs == 2 and specs["dqn"].n_envs == 1
+
+
+def _deep_specs(monkeypatch, n_envs):
+    import sb3_csrl.benchmark.suites as suites_module
+    from sb3_csrl.benchmark.report import EnvInfo
+
+    suite = SUITES["deep"]
+    monkeypatch.setattr(suites_module, "_ENV_INFO", {})
+    monkeypatch.setattr(suite, "info", lambda env: EnvInfo(env.label, 0.0, 0.0))
+    return suite.specs(1, None, None, list(suite.algorithms), n_envs=n_envs)

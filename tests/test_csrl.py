@@ -67,12 +67,6 @@ def test_continuous_spaces_are_refused():
         CSRL(gym.make("MountainCarContinuous-v0"), hierarchy=hierarchy)
 
 
-def test_more_than_one_env_is_refused():
-    venv = DummyVecEnv([lambda: gym.make(ENV_ID)] * 2)
-    with pytest.raises(ValueError, match="single stream"):
-        CSRL(venv)
-
-
 # -- learning --------------------------------------------------------------------------------
 
 
@@ -88,7 +82,7 @@ def test_terminal_observation_is_the_true_last_state():
     class StopAtFirstSuccess(BaseCallback):
         def _on_step(self):
             if self.locals["dones"][0] and self.locals["rewards"][0] == 20:
-                self.seen = (self.locals["state"], self.locals["info"]["terminal_observation"], self.locals["new_obs"][0])
+                self.seen = (self.locals["states"][0], self.locals["infos"][0]["terminal_observation"], self.locals["new_obs"][0])
                 return False
             return True
 

@@ -80,7 +80,7 @@ def test_an_out_of_range_observation_is_refused_before_anything_is_counted(tmp_p
 
 def without_tasks(state: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """A learner's state without its running tasks (what an abandoned episode resets)."""
-    return {k: v for k, v in state.items() if k != "stack" and not k.startswith("runs.")}
+    return {k: v for k, v in state.items() if not k.startswith(("stack", "runs."))}
 
 
 def test_a_decoder_of_the_wrong_length_later_on_is_named():

@@ -24,7 +24,7 @@ class Trace(BaseCallback):
         self.steps: list[tuple[int, float]] = []
 
     def _on_step(self) -> bool:
-        self.steps.append((int(self.locals["action"]), float(self.locals["rewards"][0])))
+        self.steps.append((int(self.locals["actions"][0]), float(self.locals["rewards"][0])))
         return True
 
 
@@ -101,7 +101,7 @@ def test_queries_leave_the_learner_as_it_was():
     model = CSRL("CSRL/PickupPlace2-v0", seed=0, gamma=0.999).learn(3_000)
     core = model.core
     before = learned_state(model)
-    watch = (core._watch_leaf, core._watch_step, core._watch_changes, list(core.stack))
+    watch = [(ex.watch_leaf, ex.watch_step, ex.watch_changes, list(ex.stack)) for ex in core.executions]
     rng_state = core.rng.bit_generator.state
     simulations = {name: (sel.simulations, len(sel._outcomes), len(sel._values)) for name, sel in core.selections.items()}
     pending = {name: node.dirty for name, node in core.nodes.items()}
@@ -111,7 +111,7 @@ def test_queries_leave_the_learner_as_it_was():
         assert actions.shape == (50,)
     for key, value in learned_state(model).items():
         np.testing.assert_array_equal(value, before[key], err_msg=key)
-    assert (core._watch_leaf, core._watch_step, core._watch_changes, list(core.stack)) == watch
+    assert [(ex.watch_leaf, ex.watch_step, ex.watch_changes, list(ex.stack)) for ex in core.executions] == watch
     assert core.rng.bit_generator.state == rng_state
     assert {name: (sel.simulations, len(sel._outcomes), len(sel._values)) for name, sel in core.selections.items()} == simulations
     assert {name: node.dirty for name, node in core.nodes.items()} == pending

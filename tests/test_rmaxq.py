@@ -506,11 +506,6 @@ def test_bad_parameters(kwargs, match):
         RMAXQ(ENV_ID, **kwargs)
 
 
-def test_more_than_one_env_is_refused():
-    with pytest.raises(ValueError, match="single stream"):
-        RMAXQ(DummyVecEnv([lambda: gym.make(ENV_ID)] * 2))
-
-
 def test_foreign_zips_are_refused(tmp_path, trained):
     trained.save(tmp_path / "rmaxq.zip")
     with pytest.raises(ValueError, match="not a CSRL model"):

@@ -57,6 +57,19 @@ def test_the_event_file_has_training_evaluation_and_csrl_scalars(trained):
         assert tag in tags, tag
 
 
+@pytest.mark.parametrize("vec_env", ["dummy", "subproc"])
+def test_training_with_four_envs(tmp_path, vec_env):
+    """rl-zoo's ``n_envs: 4`` (from ``-params``): one model learns from the four envs' steps, with
+    rl-zoo's evaluation and checkpoints (their frequencies divided by ``n_envs``, as rl-zoo does)."""
+    main(["train", "--algo", "csrl", "--env", ENV_ID, "-n", "2000", "-f", str(tmp_path), "--eval-freq", "1000",
+          "--eval-episodes", "1", "--save-freq", "1000", "--seed", "0", "--vec-env", vec_env, "-params", "n_envs:4"])
+    run = tmp_path / "csrl" / "CSRL-PickupPlace-v0_1"
+    model = CSRL.load(run / "CSRL-PickupPlace-v0.zip")
+    assert model.num_timesteps == 2000 and model.core.steps == 2000 and model.n_envs == 4
+    assert sorted(p.name for p in run.glob("rl_model_*_steps.zip")) == [f"rl_model_{n}_steps.zip" for n in (1000, 2000)]
+    assert (run / "evaluations.npz").exists()
+
+
 def test_training_continues_a_trained_agent_with_rl_zoo_options(trained, tmp_path):
     """``-i`` (continue), ``-P`` (progress bar), ``--vec-env subproc`` and ``-params``."""
     start = trained / "logs" / "csrl" / "CSRL-PickupPlace-v0_1" / "CSRL-PickupPlace-v0.zip"

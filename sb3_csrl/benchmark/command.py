@@ -77,8 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="benchmark-results", help="folder for the data, figures and summary")
     parser.add_argument("--algorithms", default=None, help="comma-separated rows of the suite (default: the paper's set)")
     parser.add_argument("--envs", default=None, help="comma-separated env labels of the suite (default: all of them)")
+    parser.add_argument("--n-envs", type=int, default=None,
+                        help="parallel envs of the tabular rows (CSRL, its baselines, R-MAXQ): one model learns from all of them")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    if args.n_envs is not None and args.n_envs < 1:
+        parser.error(f"--n-envs must be at least 1, got {args.n_envs}")
     suite = SUITES[args.suite]
     algorithms = suite.default if args.algorithms is None else [a.strip() for a in args.algorithms.split(",")]
     unknown = [a for a in algorithms if a not in suite.algorithms]
@@ -95,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"suite {suite.name} needs {', '.join(EXTRAS[m][0] for m in missing)}, not installed: "
                      f"pip install 'sb3-csrl[{extras}]' (from a checkout: pip install -e '.[{extras}]')")
     infos = env_infos(suite, args.out)
-    specs = suite.specs(args.seeds or suite.seeds, args.episodes, args.steps, algorithms, envs)
+    specs = suite.specs(args.seeds or suite.seeds, args.episodes, args.steps, algorithms, envs, n_envs=args.n_envs)
     print(f"{suite.name}: {len(specs)} runs ({', '.join(algorithms)} on {', '.join(envs)}), output in {args.out}",
           flush=True)
     errors = run_grid(specs, args.out, workers=args.workers, ray_address=args.ray_address, progress=not args.no_progress, fresh=suite.fresh)

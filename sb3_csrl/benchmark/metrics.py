@@ -22,6 +22,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 from csrl_envs.exact import ExactModel
 
 
+def crossed(callback: BaseCallback, every: int) -> bool:
+    """Whether the last VecEnv step crossed a multiple of ``every`` env steps (with ``n_envs``
+    envs a step adds ``n_envs``: checks land on the first count at or after each multiple)."""
+    now = callback.num_timesteps
+    return now // every != (now - callback.model.n_envs) // every
+
+
 def greedy_table(model, exact: ExactModel, deterministic: bool = False) -> np.ndarray:
     """The model's action in every state of the exact model (one batched ``predict``): the
     exploring policy, or with ``deterministic`` the deployment one."""
@@ -88,13 +95,14 @@ class OptimalityCallback(BaseCallback):
         }
 
     def _on_step(self) -> bool:
-        if self.num_timesteps in self.compare_at:
-            start = time.perf_counter()
-            self.compared[self.num_timesteps] = self.compare()
-            self.check_time += time.perf_counter() - start
+        for at in self.compare_at:
+            if self.num_timesteps - self.model.n_envs < at <= self.num_timesteps:
+                start = time.perf_counter()
+                self.compared[at] = self.compare()
+                self.check_time += time.perf_counter() - start
         every = self.check_every if self.num_timesteps <= 200 * self.check_every else 10 * self.check_every  # coarser late
         wanted = (self.steps_to_optimal, self.steps_to_optimal_deployed) if self.deployed else (self.steps_to_optimal,)
-        if self.num_timesteps % every == 0 and None in wanted:
+        if crossed(self, every) and None in wanted:
             start = time.perf_counter()
             if self.steps_to_optimal is None and is_optimal(self.model, self.exact, self.optimal):
                 self.steps_to_optimal = self.num_timesteps
@@ -144,7 +152,7 @@ class GapCallback(BaseCallback):
         self.check_time = 0.0
 
     def _on_step(self) -> bool:
-        if self.steps_to_optimal_deployed is None and self.num_timesteps % self.check_every == 0:
+        if self.steps_to_optimal_deployed is None and crossed(self, self.check_every):
             start = time.perf_counter()
             if np.all(policy_gaps(self.model, self.starts, gamma=self.gamma, sparse=self.sparse) <= 1e-9):
                 self.steps_to_optimal_deployed = self.num_timesteps

@@ -73,7 +73,7 @@ def run_row(result: dict[str, Any], env: EnvInfo) -> dict[str, Any]:
     reach = episodes_steps(_first_reaching(normalized(moving_mean(returns), env.optimal, env.random), 0.95))
     row: dict[str, Any] = {
         "suite": spec["suite"], "algorithm": spec["algorithm"], "env": spec["env"], "seed": spec["seed"], "check": spec.get("check"),
-        "episodes": n, "steps": result["steps"], "wall_time": result["wall"],
+        "n_envs": int(spec.get("n_envs", 1)), "episodes": n, "steps": result["steps"], "wall_time": result["wall"],
         "accumulated": float(returns.sum()), "regret": float(env.optimal * n - returns.sum()),
         "final_score": float(normalized(returns[-WINDOW:].mean(), env.optimal, env.random)) if n else float("nan"),
         "episodes_to_0.95": reach[0], "steps_to_0.95": reach[1],

@@ -45,7 +45,8 @@ class RunSpec:
     :param env_id: the registered gymnasium id
     :param env_kwargs: keywords of ``gym.make``
     :param wrapper: an env wrapper class as ``"module:Class"`` (Taxi's hierarchy), or ``None``
-    :param n_envs: parallel envs (PPO)
+    :param n_envs: parallel envs: PPO's from its rl-zoo entry; the tabular rows' from
+        ``--n-envs`` or, in a ``vec`` row, PPO's (one model learns from every env's steps)
     :param episodes: stop after this many episodes, or
     :param steps: after this many environment steps
     :param check: what to measure on the model: ``"exact"`` (steps until the exploring greedy
@@ -162,7 +163,7 @@ class MemorySampler(BaseCallback):
         self.rows: list[list[float]] = []
 
     def _on_step(self) -> bool:
-        if self.num_timesteps % self.every == 0:
+        if self.num_timesteps // self.every != (self.num_timesteps - self.model.n_envs) // self.every:
             core = self.model.core
             cached = sum(len(sel._outcomes) for sel in core.selections.values())
             self.rows.append([self.num_timesteps, self.model._episode_num, core.model.known_fraction(), resident_mb(), cached])
@@ -200,9 +201,15 @@ def make_model(spec: RunSpec, tensorboard_log: str | None):
             settings["policy_kwargs"] = eval(settings["policy_kwargs"], {"dict": dict})  # rl-zoo's own convention
         policy = settings.pop("policy", "MlpPolicy")
         return getattr(stable_baselines3, spec.cls)(policy, env, seed=spec.seed, tensorboard_log=tensorboard_log, verbose=0, **settings)
-    env = gym.make(spec.env_id, **spec.env_kwargs)
-    if spec.wrapper:
-        env = resolve(spec.wrapper)(env)
+    if spec.n_envs > 1:
+        from stable_baselines3.common.env_util import make_vec_env
+
+        wrapper = resolve(spec.wrapper) if spec.wrapper else None
+        env = make_vec_env(spec.env_id, n_envs=spec.n_envs, seed=spec.seed, env_kwargs=spec.env_kwargs, wrapper_class=wrapper)
+    else:
+        env = gym.make(spec.env_id, **spec.env_kwargs)
+        if spec.wrapper:
+            env = resolve(spec.wrapper)(env)
     return sb3_csrl.ALGORITHMS[_algorithm_id(spec.cls)](env, seed=spec.seed, tensorboard_log=tensorboard_log, **settings)
 
 

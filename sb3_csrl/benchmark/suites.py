@@ -14,7 +14,8 @@
 ``scale``  1 to 8 objects: episodes and time until the last 50 episodes are within 5% of the
            optimum, peak memory (a process per run)
 ``deep``   CSRL beside SB3's DQN and PPO (their packaged rl-zoo hyperparameters) on pickup and
-           place and on Taxi-v4 with the README's hierarchy, at equal environment-step budgets
+           place and on Taxi-v4 with the README's hierarchy, at equal environment-step budgets;
+           ``csrl_vec``: CSRL with as many envs as PPO's rl-zoo entry (8 on pickup and place)
 ``toytext`` FrozenLake8x8 with the flat default: the greedy start value on the true model
 ``memory`` one long household run with its memory sampled every 5,000 steps
 ``minigrid`` MiniGrid's DoorKey 5x5, 6x6 and 8x8, Unlock, RedBlueDoors-6x6 and KeyCorridorS3R1:
@@ -44,12 +45,14 @@ from sb3_csrl.benchmark.runs import RunSpec
 @dataclass(frozen=True)
 class Algo:
     """A row of a suite: the class and its settings (``zoo_budget``: DQN or PPO run for their
-    rl-zoo entry's ``n_timesteps``, not the suite's step budget)."""
+    rl-zoo entry's ``n_timesteps``, not the suite's step budget; ``vec``: a tabular row run with
+    the ``n_envs`` of PPO's rl-zoo entry for the env, so that both learn from as many streams)."""
 
     cls: str
     settings: dict[str, Any] = field(default_factory=dict)
     objects: dict[str, str] = field(default_factory=dict)
     zoo_budget: bool = False
+    vec: bool = False
 
 
 @dataclass(frozen=True)
@@ -85,9 +88,13 @@ class Suite:
     info: Callable[[Env], EnvInfo] | None = None
     table: Callable[[Any, dict, dict], str] | None = None
 
-    def specs(self, seeds: int, episodes: int | None, steps: int | None, algorithms: list[str], envs: list[str] | None = None) -> list[RunSpec]:
+    def specs(
+        self, seeds: int, episodes: int | None, steps: int | None, algorithms: list[str], envs: list[str] | None = None,
+        n_envs: int | None = None,
+    ) -> list[RunSpec]:
         """Every run of the suite, for ``seeds`` seeds (``episodes`` / ``steps`` override the budget;
-        ``envs``: only the envs of these labels)."""
+        ``envs``: only the envs of these labels; ``n_envs``: the tabular rows' parallel envs, default
+        1, or PPO's in a ``vec`` row)."""
         out = []
         for env in self.envs:
             if envs is not None and env.label not in envs:
@@ -103,6 +110,10 @@ class Suite:
                     if env.deep_env_id is not None:
                         run.update(env_id=env.deep_env_id, env_kwargs={}, wrapper=zoo.wrapper)
                     budget = zoo.n_timesteps if algo.zoo_budget else budget
+                elif algo.vec:
+                    run.update(n_envs=zoo_entry("ppo", env.deep_env_id or env.env_id).n_envs)
+                elif n_envs is not None:
+                    run.update(n_envs=n_envs)
                 for seed in range(seeds):
                     out.append(RunSpec(
                         suite=self.name, algorithm=algo_name, env=env.label, seed=seed, cls=algo.cls, objects=dict(algo.objects),
@@ -350,9 +361,16 @@ def _deep_table(runs, results, envs) -> str:
             reached = [v for v in mine["steps_to_0.95"] if v is not None and not np.isnan(v)]
             medians[algo] = float(np.median(reached)) if len(reached) == len(mine) else None
             budget = int(mine["steps"].max())
-            lines.append(f"  {algo:<6} {('%d' % medians[algo]) if medians[algo] is not None else f'not within {budget} ({len(reached)}/{len(mine)} runs)':>30}"
+            label = f"{algo} ({int(mine['n_envs'].iloc[0])} envs)" if int(mine["n_envs"].iloc[0]) > 1 else algo
+            lines.append(f"  {label:<18} {('%d' % medians[algo]) if medians[algo] is not None else f'not within {budget} ({len(reached)}/{len(mine)} runs)':>30}"
                          f"   final score {mine['final_score'].mean():.3f}")
         deep = [medians.get(a) for a in ("dqn", "ppo") if a in medians]
+        if medians.get("csrl_vec") and "ppo" in medians:  # the vec row: as many envs as PPO
+            if medians["ppo"] is not None:
+                lines.append(f"  PPO / CSRL with as many envs: {medians['ppo'] / medians['csrl_vec']:.0f}x the steps")
+            else:
+                budget = int(rows[rows["algorithm"] == "ppo"]["steps"].max())
+                lines.append(f"  PPO not within {budget} steps: at least {budget / medians['csrl_vec']:.0f}x the steps of CSRL with as many envs")
         if medians.get("csrl") and deep:
             known = [d for d in deep if d is not None]
             if known:
@@ -523,9 +541,9 @@ SUITES: dict[str, Suite] = {
     ),
     "deep": Suite(
         "deep",
-        algorithms={"csrl": Algo("CSRL"), "dqn": Algo("DQN"), "ppo": Algo("PPO")},
+        algorithms={"csrl": Algo("CSRL"), "csrl_vec": Algo("CSRL", vec=True), "dqn": Algo("DQN"), "ppo": Algo("PPO")},
         envs=[Env("PickupPlace", "CSRL/PickupPlace-v0"), Env("Taxi", "Taxi-v4", wrapper="csrl_envs.taxi:TaxiHierarchy")],
-        default=["csrl", "dqn", "ppo"], seeds=3, steps={"PickupPlace": 300_000, "Taxi": 100_000}, info=_by_env, table=_deep_table,
+        default=["csrl", "csrl_vec", "dqn", "ppo"], seeds=3, steps={"PickupPlace": 300_000, "Taxi": 100_000}, info=_by_env, table=_deep_table,
     ),
     "toytext": Suite(
         "toytext",
