@@ -11,7 +11,7 @@ BIN := $(VENV)/bin
 #   make demo TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 TORCH_INDEX_URL ?=
 
-.PHONY: demo test test-all docs benchmark clean
+.PHONY: demo test test-all docs benchmark bench-speed clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,10 @@ docs: $(VENV)/.installed
 
 benchmark: $(VENV)/.installed
 	$(BIN)/csrl-benchmark --suite fig6 --seeds 10 --workers 2
+
+# CSRL's learn against stepping the env with random actions (make_vec_env), CPU time per step
+bench-speed: $(VENV)/.installed
+	$(BIN)/python -m sb3_csrl.benchmark.speed
 
 clean:
 	rm -rf $(VENV) runs results .pytest_cache *.egg-info docs/_build docs/_generated

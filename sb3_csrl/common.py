@@ -30,10 +30,14 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import safe_mean
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
 from sb3_csrl.policies import TabularPolicy, feature_rows
 
@@ -241,6 +245,32 @@ class _CheckObservations(gym.Wrapper):
         return self._checked(observation), reward, terminated, truncated, info
 
 
+class LeanDummyVecEnv(DummyVecEnv):
+    """SB3's ``DummyVecEnv`` that copies its step's results one level deep instead of
+    ``deepcopy``: the observations, each info dict and the arrays in it (the terminal
+    observation). What ``step`` returns is as independent of the envs' later steps as SB3's,
+    unless an env keeps and mutates a nested object of an info it returned; ``deepcopy`` of
+    every info was a third of the step's cost in the learning loop. The wrapping of a plain
+    env (``CSRL(env)``) uses it; a VecEnv the user gives is used as it is."""
+
+    def step_wait(self) -> VecEnvStepReturn:
+        for env_idx in range(self.num_envs):  # SB3's DummyVecEnv.step_wait, but for the copies
+            obs, self.buf_rews[env_idx], terminated, truncated, self.buf_infos[env_idx] = self.envs[env_idx].step(self.actions[env_idx])
+            self.buf_dones[env_idx] = terminated or truncated
+            self.buf_infos[env_idx]["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[env_idx]:
+                self.buf_infos[env_idx]["terminal_observation"] = obs
+                obs, self.reset_infos[env_idx] = self.envs[env_idx].reset()
+            self._save_obs(env_idx, obs)
+        infos = [{k: v.copy() if isinstance(v, np.ndarray) else v for k, v in info.items()} for info in self.buf_infos]
+        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), infos
+
+    def _obs_from_buf(self) -> VecEnvObs:
+        if list(self.buf_obs) == [None]:  # one array (Discrete, MultiDiscrete): its copy is its deepcopy
+            return self.buf_obs[None].copy()
+        return super()._obs_from_buf()
+
+
 class TabularModelBased(BaseAlgorithm):
     """Base of the tabular model-based algorithms: a ``core`` learner fed by every env, exact saves.
 
@@ -313,10 +343,14 @@ class TabularModelBased(BaseAlgorithm):
 
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
-        """SB3's wrapping (Monitor, DummyVecEnv) with the observations checked first: a user's
-        own VecEnv casts them itself, so there only ``predict``'s and the step's checks apply."""
+        """SB3's wrapping (Monitor, then a :class:`LeanDummyVecEnv`) with the observations checked
+        first: a user's own VecEnv casts them itself, so there only ``predict``'s and the step's
+        checks apply."""
         if not isinstance(env, VecEnv):
-            env = _CheckObservations(env)
+            env = _CheckObservations(_patch_env(env))
+            if monitor_wrapper and not is_wrapped(env, Monitor):
+                env = Monitor(env)
+            env = LeanDummyVecEnv([lambda: env])
         return BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
@@ -454,12 +488,13 @@ class TabularModelBased(BaseAlgorithm):
         what = [self._what("the observation", i, n_envs) for i in envs]  # how an error names each env's observations
         what_next = [self._what("the next observation", i, n_envs) for i in envs]
         obs = self._last_obs
+        checked_next: list[Any] = [None] * n_envs  # the last step's next states, where no episode ended
         last_dump = self._episode_num
         with DeferredInterrupt() as whole:
             while self.num_timesteps < total_timesteps:
                 # one VecEnv step: every env acts on the same model, then the n_envs transitions
                 # are checked and counted in env index order (the next act_all re-plans once)
-                states = [self._observed(obs[i], what[i]) for i in envs]
+                states = [self._observed(obs[i], what[i]) if checked_next[i] is None else checked_next[i] for i in envs]
                 self._before_step()
                 before = core.acting_state()
                 try:  # from "actions chosen" to "transitions checked": a failure records nothing
@@ -484,6 +519,9 @@ class TabularModelBased(BaseAlgorithm):
                     self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
                     episodes_before = self._episode_num
                     self._episode_num += int(np.count_nonzero(dones))
+                    # checked once: a next state is the next step's state, but where the episode
+                    # ended (the env was reset: its new observation is checked on the next step)
+                    checked_next = [None if dones[i] else next_states[i] for i in envs]
                 callback.update_locals(locals())
                 if not callback.on_step():
                     break

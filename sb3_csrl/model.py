@@ -189,12 +189,12 @@ class TransitionCounts(_Rows):
         """Count one transition; True if the known model of this row changed (Alg. 1, l. 26-27)."""
         row = self._row(parent)
         n = int(self.total[row])
-        counts = self.counts[row]
-        values = self.values[row]
+        counts = self.counts[row].tolist()  # one row as Python ints: a step reads a few of them
+        values = self.values[row].tolist()
         slot = -1
         used = 0
-        for j in range(counts.shape[0]):
-            if counts[j] == 0:
+        for j, count in enumerate(counts):
+            if count == 0:
                 break
             used += 1
             if values[j] == value:
@@ -204,7 +204,7 @@ class TransitionCounts(_Rows):
         # re-weight its distribution
         self.structural = n + 1 == self.m
         if slot < 0:
-            if used == counts.shape[0]:
+            if used == len(counts):
                 for name in ("values", "counts", "probs"):
                     setattr(self, name, np.pad(getattr(self, name), ((0, 0), (0, 1))))
             slot = used
@@ -292,15 +292,21 @@ class RewardCounts(_Rows):
         row = self._row(parent)
         n = int(self.total[row]) + 1
         self.total[row] = n
-        self.reward_sum[row] += reward
-        self.reward_scale[row] = max(self.reward_scale[row], abs(reward))
-        self.done_sum[row] += terminated
-        seen = self.outcome_n[row]
-        used = int(np.count_nonzero(seen))
-        slot = int(np.argmax(self.outcomes[row, :used] == outcome)) if used else 0
-        new_outcome = used == 0 or self.outcomes[row, slot] != outcome
-        if new_outcome:
-            if used == self.outcomes.shape[1]:
+        # the row's scalars as Python numbers (numpy scalar operations cost a step more than the
+        # arithmetic); the same float64 arithmetic, so the same values as array operations
+        reward_sum = float(self.reward_sum[row]) + reward
+        self.reward_sum[row] = reward_sum
+        scale = max(float(self.reward_scale[row]), abs(reward))
+        self.reward_scale[row] = scale
+        done_sum = int(self.done_sum[row]) + terminated
+        self.done_sum[row] = done_sum
+        seen = self.outcome_n[row].tolist()
+        used = len(seen) - seen.count(0)
+        landed = self.outcomes[row, :used].tolist()
+        if outcome in landed:
+            slot = landed.index(outcome)
+        else:
+            if used == len(seen):
                 for name in ("outcomes", "outcome_n", "outcome_done", "outcome_prob", "outcome_published"):
                     setattr(self, name, np.pad(getattr(self, name), ((0, 0), (0, 1))))
             slot, used = used, used + 1
@@ -309,14 +315,13 @@ class RewardCounts(_Rows):
         self.outcome_done[row, slot] += terminated
         if n < self.m:
             return False  # still unknown
-        mean = self.reward_sum[row] / n
-        marginal = self.done_sum[row] / n
-        ends = self.outcome_done[row, :used] / self.outcome_n[row, :used]
+        mean = reward_sum / n
+        marginal = done_sum / n
+        ends = [d / c for d, c in zip(self.outcome_done[row, :used].tolist(), self.outcome_n[row, :used].tolist())]
         if self.known[row]:
-            in_use = np.where(self.outcome_published[row, :used], self.outcome_prob[row, :used], self.done_prob[row])
-            if abs(mean - self.mean_reward[row]) <= self.replan_delta * self.reward_scale[row] and (
+            if abs(mean - float(self.mean_reward[row])) <= self.replan_delta * scale and (
                 not self.learned_termination  # the end is the root goal's: its counts change no plan
-                or (abs(marginal - self.done_prob[row]) <= self.replan_delta and np.abs(ends - in_use).max() <= self.replan_delta)
+                or self._termination_stands(row, used, marginal, ends)
             ):
                 return False  # the published reward and termination stand
         else:
@@ -327,6 +332,16 @@ class RewardCounts(_Rows):
         self.outcome_prob[row, :used] = ends
         self.outcome_published[row, :used] = True
         return True
+
+    def _termination_stands(self, row: int, used: int, marginal: float, ends: list[float]) -> bool:
+        """Whether the row's published probabilities of ending are within ``replan_delta`` of the
+        counts' (an outcome not published from the row uses the row's marginal)."""
+        done_prob = float(self.done_prob[row])
+        if abs(marginal - done_prob) > self.replan_delta:
+            return False
+        published, probs = self.outcome_published[row, :used].tolist(), self.outcome_prob[row, :used].tolist()
+        in_use = [p if shown else done_prob for p, shown in zip(probs, published)]
+        return max(abs(e - p) for e, p in zip(ends, in_use)) <= self.replan_delta
 
     def check_state(self, state: dict[str, np.ndarray]) -> None:
         """Also: finite rewards, probabilities in [0, 1], outcome counts that add up."""

@@ -274,3 +274,30 @@ def test_another_env_reaching_the_frontier_first_is_not_being_stuck():
         core.observe([t + 2], 1, -1.0, [t + 3], False, False, 0)  # env 0: ahead, a new pair every step
         core.observe([t], 1, -1.0, [t + 1], False, False, 1)  # env 1: pairs env 0 made known already
     assert core.threshold_raises == 0
+
+
+def test_the_lean_dummy_vec_env_returns_what_sb3s_returns_as_copies():
+    """A plain env is wrapped in ``LeanDummyVecEnv``: the same steps as SB3's DummyVecEnv, its
+    results copied one level deep (observations, info dicts, the terminal observation)."""
+    from stable_baselines3.common.monitor import Monitor
+
+    from sb3_csrl.common import LeanDummyVecEnv
+
+    assert isinstance(CSRL(ENV_ID).get_env(), LeanDummyVecEnv)
+    ours, sb3 = (cls([lambda: Monitor(gym.make(ENV_ID))]) for cls in (LeanDummyVecEnv, DummyVecEnv))
+    for env in (ours, sb3):
+        env.seed(3)
+    first = [env.reset() for env in (ours, sb3)]
+    np.testing.assert_array_equal(*first)
+    actions = np.random.default_rng(0).integers(6, size=(3_000, 1))
+    ended = 0
+    for action in actions:
+        (o1, r1, d1, i1), (o2, r2, d2, i2) = ours.step(action), sb3.step(action)
+        np.testing.assert_array_equal(o1, o2)
+        assert r1 == r2 and d1 == d2 and i1[0].keys() == i2[0].keys()
+        assert o1 is not ours.buf_obs[None] and i1[0] is not ours.buf_infos[0]
+        if d1[0]:
+            assert i1[0]["terminal_observation"] is not ours.buf_infos[0]["terminal_observation"]
+            np.testing.assert_array_equal(i1[0]["terminal_observation"], i2[0]["terminal_observation"])
+            ended += 1
+    assert ended  # episodes ended, and their terminal observations agreed

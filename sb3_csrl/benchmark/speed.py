@@ -1,0 +1,65 @@
+"""CSRL's own cost per step, against the cost of stepping the env: ``make bench-speed``.
+
+``python -m sb3_csrl.benchmark.speed [--steps 30000] [--seeds 1,2,3] [--env CSRL/PickupPlace-v0]``
+
+For each seed, in one process, alternating: the CPU time of ``steps`` random actions through
+SB3's ``make_vec_env`` (the floor: what any SB3 algorithm pays to step the env) and of
+``CSRL(env, seed).learn(steps)``. Prints microseconds per step and their ratio. The ratio
+is the figure to compare across commits and machines; absolute times vary with the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def floor_per_step(env_id: str, steps: int, seed: int) -> float:
+    """CPU seconds per step of random actions through ``make_vec_env`` (one env)."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import sb3_csrl  # noqa: F401  (registers the environments)
+
+    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    env.reset()
+    actions = np.random.default_rng(seed).integers(env.action_space.n, size=(steps, 1))
+    start = time.process_time()
+    for action in actions:
+        env.step(action)
+    env.close()
+    return (time.process_time() - start) / steps
+
+
+def learn_per_step(env_id: str, steps: int, seed: int) -> tuple[float, int]:
+    """(CPU seconds per step of CSRL's ``learn``, episodes it finished)."""
+    from sb3_csrl import CSRL
+
+    model = CSRL(env_id, seed=seed)
+    start = time.process_time()
+    model.learn(steps)
+    return (time.process_time() - start) / steps, model._episode_num
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sb3_csrl.benchmark.speed", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=30_000)
+    parser.add_argument("--seeds", default="1,2,3", help="comma-separated seeds, one row each")
+    parser.add_argument("--env", default="CSRL/PickupPlace-v0")
+    args = parser.parse_args(argv)
+    print(f"{args.env}, {args.steps} steps per row, CPU time")
+    print(f"  {'seed':>4} {'floor us/step':>14} {'CSRL us/step':>13} {'ratio':>6} {'episodes':>9}")
+    ratios = []
+    for seed in (int(s) for s in args.seeds.split(",")):
+        floor = floor_per_step(args.env, args.steps, seed)
+        learn, episodes = learn_per_step(args.env, args.steps, seed)
+        ratios.append(learn / floor)
+        print(f"  {seed:>4} {floor * 1e6:>14.1f} {learn * 1e6:>13.1f} {learn / floor:>6.2f} {episodes:>9}", flush=True)
+    print(f"  median ratio {np.median(ratios):.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
