@@ -266,7 +266,7 @@ class LeanDummyVecEnv(DummyVecEnv):
         return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), infos
 
     def _obs_from_buf(self) -> VecEnvObs:
-        if list(self.buf_obs) == [None]:  # one array (Discrete, MultiDiscrete): its copy is its deepcopy
+        if self.keys == [None]:  # one array (Discrete, MultiDiscrete): its copy is its deepcopy
             return self.buf_obs[None].copy()
         return super()._obs_from_buf()
 

@@ -254,18 +254,18 @@ class CSRLCore:
             return [self._explore_or_act(node, state) for state in states]
         if len(states) == 1:  # one env: the same steps without the lists
             state, ex = states[0], self.executions[0 if envs is None else envs[0]]
-            leaf = self._start_tasks(state, ex)
-            node = self.nodes[leaf]
-            node.plan()
-            self._watch_progress(ex, leaf, node, state)
-            return [self._explore_or_act(node, state)]
-        envs = range(len(states)) if envs is None else envs
-        leaves = [self._start_tasks(state, self.executions[i]) for state, i in zip(states, envs)]
-        for leaf, i, state in zip(leaves, envs, states):
-            node = self.nodes[leaf]
-            node.plan()
-            self._watch_progress(self.executions[i], leaf, node, state)
-        return [self._explore_or_act(self.nodes[leaf], state) for leaf, state in zip(leaves, states)]
+            return [self._explore_or_act(self._planned_leaf(ex, self._start_tasks(state, ex), state), state)]
+        executions = [self.executions[i] for i in (range(len(states)) if envs is None else envs)]
+        leaves = [self._start_tasks(state, ex) for state, ex in zip(states, executions)]
+        nodes = [self._planned_leaf(ex, leaf, state) for ex, leaf, state in zip(executions, leaves, states)]
+        return [self._explore_or_act(node, state) for node, state in zip(nodes, states)]
+
+    def _planned_leaf(self, ex: Execution, leaf: str, state: Sequence[int]) -> NodeModel:
+        """The leaf task's node, planned (Algorithm 1, line 22), after its stuck watch in ``ex``."""
+        node = self.nodes[leaf]
+        node.plan()
+        self._watch_progress(ex, leaf, node, state)
+        return node
 
     def _start_tasks(self, state: Sequence[int], ex: Execution) -> str:
         """End the tasks whose goal holds and select new ones down to a leaf task (Algorithm 1,

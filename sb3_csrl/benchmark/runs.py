@@ -22,6 +22,8 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
+from sb3_csrl.benchmark.metrics import crossed
+
 
 RECORD_FORMAT = 1
 """The version of what :func:`execute` records for a spec: bump it when a change to the code
@@ -163,7 +165,7 @@ class MemorySampler(BaseCallback):
         self.rows: list[list[float]] = []
 
     def _on_step(self) -> bool:
-        if self.num_timesteps // self.every != (self.num_timesteps - self.model.n_envs) // self.every:
+        if crossed(self, self.every):
             core = self.model.core
             cached = sum(len(sel._outcomes) for sel in core.selections.values())
             self.rows.append([self.num_timesteps, self.model._episode_num, core.model.known_fraction(), resident_mb(), cached])
