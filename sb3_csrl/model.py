@@ -1,17 +1,13 @@
 """The factored model CSRL learns (Algorithm 1, lines 11-28) and the node models built from it (Theorem 1).
 
-- :class:`TransitionCounts` holds, for one component ``C_k`` and one action (or the
-  default action), a count ``n(P_{k,a}, a)`` per parent value and the empirical
-  distribution of the component's next value. Only parent values that were seen take
-  memory.
-- :class:`RewardCounts` holds, per action and value ``u`` of the action's reward features
-  (see :meth:`Hierarchy.reward_parent`), the mean reward and, per value ``u'`` of the same
-  features in the next state, the probability that the episode ends.
-- :class:`FactoredModel` owns all of them and updates them from one transition.
+- :class:`FactoredModel` owns the counts of every factor and reward
+  (:mod:`sb3_csrl.counts`) and updates them from one transition: one compiled call a step
+  (:func:`sb3_csrl.counts.count_step`), whose events (the rows whose published model changed)
+  it forwards to the nodes reading them.
 - :class:`NodeModel` is the model of one node over its own features ``F_i``: the product
-  of its components' factors (Theorem 1), unknown pairs sent to the fictitious state, goal
-  states terminal. It re-assembles only the rows that a changed count touches and re-plans
-  with :func:`sb3_csrl.planning.propagate`.
+  of its components' factors (Theorem 1, compiled in :func:`assemble_rows`), unknown pairs
+  sent to the fictitious state, goal states terminal. It re-assembles only the rows that a
+  changed count touches and re-plans with :func:`sb3_csrl.planning.propagate`.
 
 **Termination.** gymnasium's ``terminated`` says that the *next* state is terminal, worth 0.
 A node's row therefore holds ``P(s', episode goes on | s, a) = prod_k P(C_k' | Par(C_k, a), a)
@@ -33,8 +29,12 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
+from numba import njit
 
 from sb3_csrl import planning
+from sb3_csrl.counts import (  # noqa: F401  (DENSE_INDEX_LIMIT and check_saved: read through this module too)
+    CHANGED, DENSE_INDEX_LIMIT, RAISED, STRUCTURAL, CountStore, RewardCounts, TransitionCounts, check_saved, count_step,
+)
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, condition_mask, mixed_radix
 from sb3_csrl.parents import FactorParents, FactorSource, ParentLearning, factor_source
@@ -51,349 +51,7 @@ MAX_NODE_STATES = 20_000_000
 """Largest node state space planned over densely (the household root is 1.6 million)."""
 
 
-DENSE_INDEX_LIMIT = 1 << 22
-"""Parent domains up to this size get a dense parent -> row index (4 bytes a value);
-larger ones (a component only the root owns, say) a sorted index of the seen values."""
-
-
-def check_saved(name: str, value: Any, low: float | None = None, high: float | None = None, integer: bool = False) -> np.ndarray:
-    """A saved array as numpy, refused (a ValueError naming it) if it holds a non-finite
-    value, a fraction where counts are whole, or a value outside ``[low, high]``."""
-    array = np.asarray(value)
-    if array.dtype.kind not in "iubf":
-        raise ValueError(f"{name} holds {array.dtype} values, not numbers")
-    if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} holds a value that is not finite (NaN or infinite)")
-    if integer and array.dtype.kind == "f":
-        raise ValueError(f"{name} holds fractions where counts are whole numbers")
-    if array.size and low is not None and array.min() < low:
-        raise ValueError(f"{name} holds {array.min()}, below {low}")
-    if array.size and high is not None and array.max() > high:
-        raise ValueError(f"{name} holds {array.max()}, above {high}")
-    return array
-
-
-class _Rows:
-    """Rows allocated on first sight of a parent value, with a vectorized value -> row look-up.
-
-    Row 0 is a sentinel for "never seen" (unknown, no counts); the counts grow only with
-    the parent values seen. Subclasses keep, per row, the known model the planner reads,
-    refreshed in ``add`` only when it changes.
-    """
-
-    _arrays: tuple[str, ...] = ()
-
-    def __init__(self, m: int, domain: int) -> None:
-        self.m = m
-        self.domain = domain
-        self.row_of: dict[int, int] = {}
-        self.dense = np.zeros(domain, dtype=np.int32) if domain <= DENSE_INDEX_LIMIT else None
-        self.sorted_keys = np.empty(0, dtype=np.int64)
-        self.sorted_rows = np.empty(0, dtype=np.int64)
-        self.total = np.zeros(16, dtype=np.int64)
-        self.known = np.zeros(16, dtype=bool)
-        self.n_known = 0
-
-    def __len__(self) -> int:
-        return len(self.row_of)
-
-    def _row(self, key: int) -> int:
-        row = self.row_of.get(key)
-        if row is not None:
-            return row
-        row = len(self.row_of) + 1
-        self.row_of[key] = row
-        if self.dense is not None:
-            self.dense[key] = row
-        else:
-            pos = np.searchsorted(self.sorted_keys, key)
-            self.sorted_keys = np.insert(self.sorted_keys, pos, key)
-            self.sorted_rows = np.insert(self.sorted_rows, pos, row)
-        if row >= self.total.shape[0]:
-            for name in ("total", "known", *self._arrays):
-                array = getattr(self, name)
-                grown = np.zeros((2 * array.shape[0],) + array.shape[1:], dtype=array.dtype)
-                grown[: array.shape[0]] = array
-                setattr(self, name, grown)
-        return row
-
-    def lookup(self, keys: np.ndarray) -> np.ndarray:
-        """Row of every parent value, 0 (the sentinel) where it was never seen."""
-        if self.dense is not None:
-            return self.dense[keys]
-        if len(self.sorted_keys) == 0:
-            return np.zeros(keys.shape, dtype=np.int64)
-        pos = np.minimum(np.searchsorted(self.sorted_keys, keys), len(self.sorted_keys) - 1)
-        return np.where(self.sorted_keys[pos] == keys, self.sorted_rows[pos], 0)
-
-    def state_dict(self) -> dict[str, np.ndarray]:
-        n = len(self.row_of) + 1
-        out = {"parents": np.fromiter(self.row_of, dtype=np.int64, count=n - 1)}
-        for name in ("total", *self._counts):
-            out[name] = getattr(self, name)[1:n].copy()
-        return out
-
-    def check_state(self, state: dict[str, np.ndarray]) -> None:
-        """Refuse saved counts no learner could have made (before any is used): parent values
-        outside the domain or repeated, negative or non-integral counts, non-finite values."""
-        keys = check_saved("parents", state["parents"], 0, self.domain - 1, integer=True)
-        if len(np.unique(keys)) != len(keys):
-            raise ValueError("parents: a parent value is listed twice")
-        for name in ("total", *self._counts):
-            if name not in state:
-                raise ValueError(f"{name} is missing")
-            if len(state[name]) != len(keys):
-                raise ValueError(f"{name} has {len(state[name])} rows for {len(keys)} parent values")
-        check_saved("total", state["total"], 0, integer=True)
-
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        self.check_state(state)
-        self.__init__(self.m, self.domain)
-        for key in np.asarray(state["parents"], dtype=np.int64).tolist():
-            self._row(key)
-        n = len(self.row_of) + 1
-        for name in ("total", *self._counts):
-            saved = np.asarray(state[name])
-            array = getattr(self, name)
-            if array.ndim == 2 and saved.ndim == 2 and saved.shape[1] > array.shape[1]:
-                array = np.zeros((array.shape[0], saved.shape[1]), dtype=array.dtype)
-                setattr(self, name, array)
-            if saved.ndim == 2:
-                array[1:n, : saved.shape[1]] = saved
-            else:
-                array[1:n] = saved
-        self._refresh_all()
-
-
-class TransitionCounts(_Rows):
-    """``n(P_{k,a}, a)`` and the next-value counts of one component for one action.
-
-    The planner reads ``values[row]`` (next values seen) with ``probs[row]`` (their
-    empirical probabilities, zero until the row is known, Algorithm 1 lines 12-15; in a
-    stochastic domain re-published once they moved by ``replan_delta``).
-    """
-
-    _arrays = ("values", "counts", "probs")
-    _counts = ("values", "counts", "probs")  # probs: the published distributions, saved as they are
-    replan_delta = 0.01
-    """A known row's published distribution (the one planners read) is updated when the
-    empirical one has moved more than this in L1 since; each such update re-plans."""
-
-    def __init__(self, m: int, domain: int) -> None:
-        super().__init__(m, domain)
-        self.values = np.zeros((16, 1), dtype=np.int64)
-        self.counts = np.zeros((16, 1), dtype=np.int64)
-        self.probs = np.zeros((16, 1), dtype=np.float64)
-
-    def add(self, parent: int, value: int) -> bool:
-        """Count one transition; True if the known model of this row changed (Alg. 1, l. 26-27)."""
-        row = self._row(parent)
-        n = int(self.total[row])
-        counts = self.counts[row].tolist()  # one row as Python ints: a step reads a few of them
-        values = self.values[row].tolist()
-        slot = -1
-        used = 0
-        for j, count in enumerate(counts):
-            if count == 0:
-                break
-            used += 1
-            if values[j] == value:
-                slot = j
-        deterministic_so_far = slot == 0 and used == 1
-        # structural: the row became known (a fictitious pair is gone); later samples only
-        # re-weight its distribution
-        self.structural = n + 1 == self.m
-        if slot < 0:
-            if used == len(counts):
-                for name in ("values", "counts", "probs"):
-                    setattr(self, name, np.pad(getattr(self, name), ((0, 0), (0, 1))))
-            slot = used
-            used += 1
-            self.values[row, slot] = value
-        self.counts[row, slot] += 1
-        self.total[row] = n + 1
-        if n + 1 < self.m or (deterministic_so_far and n >= self.m):
-            return False  # still unknown, or a known row that only ever saw this value
-        new = self.counts[row, :used] / (n + 1)
-        if not self.known[row]:
-            self.known[row] = True
-            self.n_known += 1
-        elif np.abs(new - self.probs[row, :used]).sum() <= self.replan_delta:
-            return False  # the published distribution stands (within replan_delta in L1)
-        self.probs[row, :used] = new
-        return True
-
-    def check_state(self, state: dict[str, np.ndarray]) -> None:
-        """Also: the counts sum to the row's total, and a published distribution is one."""
-        super().check_state(state)
-        counts = check_saved("counts", state["counts"], 0, integer=True)
-        check_saved("values", state["values"], 0, integer=True)
-        if counts.size and not np.array_equal(counts.reshape(len(counts), -1).sum(axis=1), np.asarray(state["total"])):
-            raise ValueError("counts: a row's counts do not sum to its total")
-        probs = check_saved("probs", state["probs"], 0.0, 1.0)
-        sums = probs.reshape(len(probs), -1).sum(axis=1) if probs.size else np.zeros(0)
-        if not np.all((sums == 0.0) | (np.abs(sums - 1.0) <= 1e-6)):
-            raise ValueError("probs: a published distribution does not sum to 1")
-
-    def _refresh_all(self) -> None:
-        self.known[:] = self.total >= self.m
-        self.known[0] = False
-        self.n_known = int(self.known.sum())
-        self.probs = np.where(self.known[:, None], self.probs, 0.0)
-
-    def republish(self) -> None:
-        """Publish every known row's empirical distribution as it stands (the deployment
-        model, :meth:`FactoredModel.snapshot`: no ``replan_delta`` lag)."""
-        self._refresh_all()
-        total = np.maximum(self.total, 1)[:, None]
-        self.probs = np.where(self.known[:, None], self.counts / total, 0.0)
-
-
-class RewardCounts(_Rows):
-    """Reward and termination of one action, per value ``u`` of its reward features.
-
-    The mean reward is learned per ``u`` (Algorithm 1 learns transitions; rewards the same
-    way). Termination is learned per ``(u, u')``, with ``u'`` the value of the same features
-    in the *next* state: gymnasium's ``terminated`` says that the next state is terminal, so
-    whether a stochastic step ends the episode depends on where it lands (a slip into a
-    hole). ``outcomes[row]`` holds the ``u'`` seen from the row, ``outcome_prob[row]`` their
-    published probability of ending; ``done_prob[row]`` is the row's marginal, used for an
-    outcome not published from ``u``. A known row re-publishes when its mean reward moved by
-    more than ``replan_delta`` times the largest reward seen in the row, or a probability of
-    ending in use by more than ``replan_delta`` (deterministic rows never do). Deterministic
-    termination is thus known from the same ``m`` samples as the reward.
-    """
-
-    _arrays = (
-        "reward_sum", "reward_scale", "done_sum", "mean_reward", "done_prob",
-        "outcomes", "outcome_n", "outcome_done", "outcome_prob", "outcome_published",
-    )
-    _counts = _arrays  # the published values (mean_reward, done_prob, outcome_prob) are saved as they are
-    replan_delta = TransitionCounts.replan_delta
-
-    def __init__(self, m: int, domain: int, learned_termination: bool = True) -> None:
-        super().__init__(m, domain)
-        self.learned_termination = learned_termination  # False: the end is the root goal's, not learned
-        self.reward_sum = np.zeros(16, dtype=np.float64)
-        self.reward_scale = np.zeros(16, dtype=np.float64)  # largest |reward| seen in the row
-        self.done_sum = np.zeros(16, dtype=np.int64)
-        self.mean_reward = np.zeros(16, dtype=np.float64)
-        self.done_prob = np.zeros(16, dtype=np.float64)
-        self.outcomes = np.zeros((16, 1), dtype=np.int64)
-        self.outcome_n = np.zeros((16, 1), dtype=np.int64)
-        self.outcome_done = np.zeros((16, 1), dtype=np.int64)
-        self.outcome_prob = np.zeros((16, 1), dtype=np.float64)
-        self.outcome_published = np.zeros((16, 1), dtype=bool)  # else the marginal stands for it
-
-    def add(self, parent: int, reward: float, terminated: bool, outcome: int) -> bool:
-        """Count one step from reward-feature value ``parent`` that gave ``reward`` and landed
-        on reward-feature value ``outcome`` (ending the episode if ``terminated``); True if
-        the row's published reward or termination changed (it became known, or moved)."""
-        row = self._row(parent)
-        n = int(self.total[row]) + 1
-        self.total[row] = n
-        # the row's scalars as Python numbers (numpy scalar operations cost a step more than the
-        # arithmetic); the same float64 arithmetic, so the same values as array operations
-        reward_sum = float(self.reward_sum[row]) + reward
-        self.reward_sum[row] = reward_sum
-        scale = max(float(self.reward_scale[row]), abs(reward))
-        self.reward_scale[row] = scale
-        done_sum = int(self.done_sum[row]) + terminated
-        self.done_sum[row] = done_sum
-        seen = self.outcome_n[row].tolist()
-        used = len(seen) - seen.count(0)
-        landed = self.outcomes[row, :used].tolist()
-        if outcome in landed:
-            slot = landed.index(outcome)
-        else:
-            if used == len(seen):
-                for name in ("outcomes", "outcome_n", "outcome_done", "outcome_prob", "outcome_published"):
-                    setattr(self, name, np.pad(getattr(self, name), ((0, 0), (0, 1))))
-            slot, used = used, used + 1
-            self.outcomes[row, slot] = outcome
-        self.outcome_n[row, slot] += 1
-        self.outcome_done[row, slot] += terminated
-        if n < self.m:
-            return False  # still unknown
-        mean = reward_sum / n
-        marginal = done_sum / n
-        ends = [d / c for d, c in zip(self.outcome_done[row, :used].tolist(), self.outcome_n[row, :used].tolist())]
-        if self.known[row]:
-            if abs(mean - float(self.mean_reward[row])) <= self.replan_delta * scale and (
-                not self.learned_termination  # the end is the root goal's: its counts change no plan
-                or self._termination_stands(row, used, marginal, ends)
-            ):
-                return False  # the published reward and termination stand
-        else:
-            self.known[row] = True
-            self.n_known += 1
-        self.mean_reward[row] = mean
-        self.done_prob[row] = marginal
-        self.outcome_prob[row, :used] = ends
-        self.outcome_published[row, :used] = True
-        return True
-
-    def _termination_stands(self, row: int, used: int, marginal: float, ends: list[float]) -> bool:
-        """Whether the row's published probabilities of ending are within ``replan_delta`` of the
-        counts' (an outcome not published from the row uses the row's marginal)."""
-        done_prob = float(self.done_prob[row])
-        if abs(marginal - done_prob) > self.replan_delta:
-            return False
-        published, probs = self.outcome_published[row, :used].tolist(), self.outcome_prob[row, :used].tolist()
-        in_use = [p if shown else done_prob for p, shown in zip(probs, published)]
-        return max(abs(e - p) for e, p in zip(ends, in_use)) <= self.replan_delta
-
-    def check_state(self, state: dict[str, np.ndarray]) -> None:
-        """Also: finite rewards, probabilities in [0, 1], outcome counts that add up."""
-        super().check_state(state)
-        for name in ("reward_sum", "mean_reward"):
-            check_saved(name, state[name])
-        check_saved("reward_scale", state["reward_scale"], 0.0)
-        for name in ("done_prob", "outcome_prob"):
-            check_saved(name, state[name], 0.0, 1.0)
-        total = np.asarray(state["total"])
-        if np.any(check_saved("done_sum", state["done_sum"], 0, integer=True) > total):
-            raise ValueError("done_sum: more episode ends than steps in a row")
-        n = check_saved("outcome_n", state["outcome_n"], 0, integer=True)
-        if n.size and not np.array_equal(n.reshape(len(total), -1).sum(axis=1), total):
-            raise ValueError("outcome_n: a row's outcome counts do not sum to its total")
-        if np.any(check_saved("outcome_done", state["outcome_done"], 0, integer=True) > n):
-            raise ValueError("outcome_done: more episode ends than landings on an outcome")
-
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        learned_termination = self.learned_termination
-        super().load_state_dict(state)  # re-initializes the rows (and the flag)
-        self.learned_termination = learned_termination
-
-    def termination(self, rows: np.ndarray, outcomes: np.ndarray) -> np.ndarray:
-        """Published probability that a step from ``rows`` [N] landing on reward-feature values
-        ``outcomes`` [N, B] ends the episode (the row's marginal for an outcome it never saw)."""
-        match = (self.outcomes[rows][:, None, :] == outcomes[:, :, None]) & self.outcome_published[rows][:, None, :]
-        per_outcome = (match * self.outcome_prob[rows][:, None, :]).sum(axis=2)
-        return np.where(match.any(axis=2), per_outcome, self.done_prob[rows][:, None])
-
-    def _refresh_all(self) -> None:
-        self.known[:] = self.total >= self.m
-        self.known[0] = False
-        self.n_known = int(self.known.sum())
-
-    def republish(self) -> None:
-        """Publish every known row's empirical reward and termination as they stand (see
-        :meth:`TransitionCounts.republish`)."""
-        self._refresh_all()
-        total = np.maximum(self.total, 1)
-        self.mean_reward = np.where(self.known, self.reward_sum / total, 0.0)
-        self.done_prob = np.where(self.known, self.done_sum / total, 0.0)
-        seen = self.outcome_n > 0
-        self.outcome_published = seen & self.known[:, None]
-        self.outcome_prob = np.where(self.outcome_published, self.outcome_done / np.maximum(self.outcome_n, 1), 0.0)
-
-    def lowest_mean(self) -> float | None:
-        """The lowest mean reward of a row seen at least once (``None``: none seen)."""
-        seen = self.total[1 : len(self.row_of) + 1]
-        if not len(seen):
-            return None
-        return float((self.reward_sum[1 : len(self.row_of) + 1] / seen).min())
+_NO_RAISED = (np.zeros((1, 1), dtype=np.int64), np.zeros(1, dtype=np.int64))
 
 
 class FactorUpdate(NamedTuple):
@@ -407,6 +65,107 @@ class FactorUpdate(NamedTuple):
 
 def _digits(nvec: np.ndarray, features: Sequence[int]) -> tuple[tuple[int, int], ...]:
     return tuple(zip(features, mixed_radix(nvec, features).tolist()))
+
+
+@njit(cache=True)
+def assemble_rows(
+    states, j, m_local, learned_termination, uses, stack, offsets, offset_start, table_t, table_start,
+    t_index, t_total, t_values, t_probs, t_width, reward_use, r_start, r_index, r_total, r_mean, r_outcomes, r_published, r_outcome_prob,
+    r_done, nxt, prob, reward, known,
+):
+    """Theorem 1's product for rows ``(states, j)`` of a node, as :meth:`NodeModel._assemble_arrays`
+    computes it: per state, the outer product of its components' next values (the component
+    order of the node, one slot of each table in turn) with the product of their published
+    probabilities, times the probability that the episode goes on where it lands; then the
+    non-zero entries first (in that order) and the branching cut to the most any state needs.
+    Returns the rows that switched between known and unknown, or ``-width`` (nothing
+    written) when the node's branching must first grow to ``width``."""
+    n, K = states.shape[0], uses.shape[1]
+    combos = 1
+    for c in range(K):
+        combos *= t_width[table_t[j, c]]
+    cn = np.zeros((n, combos), dtype=np.int64)
+    cp = np.zeros((n, combos), dtype=np.float64)
+    tn = np.empty(combos, dtype=np.int64)
+    tp = np.empty(combos, dtype=np.float64)
+    row_known = np.empty(n, dtype=np.bool_)
+    r_rows = np.empty(n, dtype=np.int64)
+    most = 1
+    for i in range(n):
+        s = states[i]
+        r_row = r_index[r_start + stack[reward_use, s]]
+        r_rows[i] = r_row
+        ok = r_total[r_row] >= m_local
+        cur = 1
+        cn[i, 0] = 0
+        cp[i, 0] = 1.0
+        for c in range(K):
+            t = table_t[j, c]
+            row = t_index[table_start[j, c] + stack[uses[j, c], s]]
+            ok = ok and t_total[row] >= m_local
+            w = t_width[t]
+            base = offset_start[c]
+            if w == 1:
+                v = offsets[base + t_values[row, 0]]
+                p = t_probs[row, 0]
+                for q in range(cur):
+                    cn[i, q] += v
+                    cp[i, q] *= p
+            else:
+                for q in range(cur):
+                    tn[q] = cn[i, q]
+                    tp[q] = cp[i, q]
+                for q in range(cur):
+                    for b in range(w):
+                        cn[i, q * w + b] = tn[q] + offsets[base + t_values[row, b]]
+                        cp[i, q * w + b] = tp[q] * t_probs[row, b]
+                cur *= w
+        row_known[i] = ok
+        if learned_termination:  # a next state that ends the episode is worth 0: drop its mass
+            for q in range(combos):
+                landed = stack[reward_use, cn[i, q]]
+                end = r_done[r_row]
+                for b in range(r_outcomes.shape[1]):
+                    if r_published[r_row, b] and r_outcomes[r_row, b] == landed:
+                        end = r_outcome_prob[r_row, b]
+                        break
+                cp[i, q] = cp[i, q] * (1.0 - end)
+        nonzero = 0
+        for q in range(combos):
+            if cp[i, q] > 0.0:
+                nonzero += 1
+        most = max(most, nonzero)
+    width = most if most < combos else combos
+    if width > nxt.shape[2]:
+        return -width
+    changes = 0
+    for i in range(n):
+        s = states[i]
+        b = 0
+        if width < combos:  # keep the branching small: non-zero entries first, then cut
+            for q in range(combos):
+                if cp[i, q] > 0.0 and b < width:
+                    nxt[s, j, b] = cn[i, q]
+                    prob[s, j, b] = cp[i, q]
+                    b += 1
+            for q in range(combos):
+                if not cp[i, q] > 0.0 and b < width:
+                    nxt[s, j, b] = cn[i, q]
+                    prob[s, j, b] = cp[i, q]
+                    b += 1
+        else:
+            for q in range(combos):
+                nxt[s, j, q] = cn[i, q]
+                prob[s, j, q] = cp[i, q]
+            b = combos
+        for q in range(b, nxt.shape[2]):
+            nxt[s, j, q] = 0
+            prob[s, j, q] = 0.0
+        reward[s, j] = r_mean[r_rows[i]]
+        if known[s, j] != row_known[i]:
+            changes += 1
+        known[s, j] = row_known[i]
+    return changes
 
 
 class FactoredModel:
@@ -424,13 +183,18 @@ class FactoredModel:
         self.parent_learning = parent_learning
         self._readers: dict[tuple[int, int], list[NodeModel]] = {}  # factor key -> nodes reading it
         nvec = hierarchy.nvec
+        # every table of the model in two stores, so that one compiled call counts a step
+        self.transition_store = CountStore({}, TransitionCounts._slot_fields)
+        self.reward_store = CountStore(RewardCounts._row_fields, RewardCounts._slot_fields)
         self.transitions: dict[tuple[int, int], TransitionCounts] = {
-            key: TransitionCounts(m, hierarchy.domain_size(hierarchy.parent(key[0], key[1])))
+            key: TransitionCounts(m, hierarchy.domain_size(hierarchy.parent(key[0], key[1])), self.transition_store)
             for key in hierarchy.factor_keys()
         }
         learned_termination = hierarchy.goal is None  # else the root goal says when episodes end
+        self.learned_termination = learned_termination
         self.rewards = [
-            RewardCounts(m, hierarchy.domain_size(hierarchy.reward_parent(a)), learned_termination) for a in range(hierarchy.n_actions)
+            RewardCounts(m, hierarchy.domain_size(hierarchy.reward_parent(a)), learned_termination, self.reward_store)
+            for a in range(hierarchy.n_actions)
         ]
         # Per action, per component: what one step updates, as plain Python tuples (cheap).
         self._plan: list[list[FactorUpdate]] = [
@@ -451,7 +215,9 @@ class FactoredModel:
             for key in self.transitions:
                 candidates = hierarchy.parent(*key)
                 if candidates:
-                    self.parents[key] = FactorParents(candidates, nvec, parent_learning, lambda domain: TransitionCounts(m, domain))
+                    self.parents[key] = FactorParents(
+                        candidates, nvec, parent_learning, lambda domain: TransitionCounts(m, domain, self.transition_store),
+                    )
         self.sources: dict[tuple[int, int], FactorSource] = {key: self._source(key) for key in self.transitions}
         self.sources_version = 0  # bumped when a factor switched to another parent subset
         self.subscribers: list[NodeModel] = []
@@ -459,9 +225,129 @@ class FactoredModel:
         self.version = 0  # bumped whenever a known row changed
         self.structure_version = 0  # bumped when a row became known
         self.reweights = 0  # bumped when a known row's published distribution moved
+        self._step_plan = self._compiled_plan()
+        self._events = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)
+        self._raised_for: tuple[int, ...] = ()  # the node thresholds the raised arrays were built for
+        self._arguments_for: tuple[Any, ...] = ()  # what count_step's bundled arguments were built for
+
+    def _compiled_plan(self) -> tuple[np.ndarray, ...] | None:
+        """:func:`count_step`'s plan arrays (per action and component: the factor's table and
+        parent digits; per component its value digits), ``None`` where a step must be counted
+        table by table: parent learning (its tests count in Python) or a table without a dense
+        index."""
+        h = self.hierarchy
+        if self.parents or any(t.index_start < 0 for t in (*self.transitions.values(), *self.rewards)):
+            return None
+        A, K = h.n_actions, len(h.components)
+
+        def digits(rows: list[tuple[tuple[int, int], ...]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            width = max(1, max(len(r) for r in rows))
+            feat, stride = np.zeros((len(rows), width), dtype=np.int64), np.zeros((len(rows), width), dtype=np.int64)
+            for i, r in enumerate(rows):
+                feat[i, : len(r)] = [f for f, _ in r]
+                stride[i, : len(r)] = [st for _, st in r]
+            return feat, stride, np.array([len(r) for r in rows], dtype=np.int64)
+
+        table_of = np.array([[self.transitions[u.key].t for u in per_action] for per_action in self._plan], dtype=np.int64).reshape(A, K)
+        pf, ps, pn = digits([u.parent_digits for per_action in self._plan for u in per_action])
+        vf, vs, vn = digits([u.value_digits for u in self._plan[0]] if A else [()])
+        rf, rs, rn = digits(self._reward_plan)
+        index_start = np.array([t.index_start for t in self.transitions.values()], dtype=np.int64)
+        order = np.argsort([t.t for t in self.transitions.values()])
+        r_index_start = np.array([r.index_start for r in self.rewards], dtype=np.int64)
+        return (
+            table_of, pf.reshape(A, K, -1), ps.reshape(A, K, -1), pn.reshape(A, K), vf, vs, vn,
+            index_start[order], rf, rs, rn, r_index_start,
+        )
+
+    def _raised_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per transition table, the raised thresholds (above ``m``) of the nodes reading it, and
+        those of every node for the rewards: a row reaching one became known in that node."""
+        thresholds = tuple(node.m_local for node in self.subscribers)
+        if thresholds != self._raised_for or not hasattr(self, "_raised"):
+            above = lambda nodes: sorted({n.m_local for n in nodes if n.m_local > self.m})  # noqa: E731
+            per_table = {self.transitions[key].t: above(nodes) for key, nodes in self._readers.items()}
+            width = max([1, *(len(v) for v in per_table.values())])
+            raised = np.zeros((self.transition_store.n_tables, width), dtype=np.int64)
+            for t, values in per_table.items():
+                raised[t, : len(values)] = values
+            self._raised = (raised, np.array(above(self.subscribers) or [0], dtype=np.int64))
+            self._raised_for = thresholds
+        return self._raised
 
     def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool) -> None:
-        """Count one real transition (Algorithm 1, lines 25-28)."""
+        """Count one real transition (Algorithm 1, lines 25-28): one compiled call where every
+        row it updates was seen before (:func:`count_step`), else table by table."""
+        if self._step_plan is None:
+            self._observe_tables(state, action, reward, next_state, terminated)
+            return
+        step = (action, np.asarray(state, dtype=np.int64), np.asarray(next_state, dtype=np.int64), float(reward), bool(terminated))
+        n = count_step(*step, *self._step_arguments())
+        if n < 0:  # a row never seen, or one more value than its slots: allocate, count again
+            self._allocate(state, action, next_state)
+            n = count_step(*step, *self._step_arguments())
+        if n:
+            for k, parent, flags in self._events[:n].tolist():
+                self._changed(self._plan[action][k].key if k >= 0 else None, action, parent, flags)
+
+    def _step_arguments(self) -> tuple[Any, ...]:
+        """:func:`count_step`'s arguments after the step's own: the plan, the raised thresholds
+        and the stores' arrays (bundled again when a store replaced one or a threshold was raised)."""
+        ts, rs = self.transition_store, self.reward_store
+        any_raised = self.max_threshold > self.m
+        stamp = (ts.generation, rs.generation, any_raised and tuple(node.m_local for node in self.subscribers))
+        if stamp != self._arguments_for:
+            raised, r_raised = self._raised_arrays() if any_raised else _NO_RAISED
+            plan = self._step_plan
+            self._arguments = (
+                self.m, TransitionCounts.replan_delta, self.learned_termination, any_raised, self._events,
+                *plan[:7], raised, plan[7], ts.index, ts.total, ts.values, ts.counts, ts.probs, ts.known, ts.n_known, ts.width, ts.scratch,
+                *plan[8:12], r_raised, rs.index, rs.total, rs.known, rs.n_known, rs.width,
+                rs.reward_sum, rs.reward_scale, rs.done_sum, rs.mean_reward, rs.done_prob, rs.outcomes, rs.outcome_n, rs.outcome_done,
+                rs.outcome_prob, rs.outcome_published,
+            )
+            self._arguments_for = stamp
+        return self._arguments
+
+    def _allocate(self, state: Sequence[int], action: int, next_state: Sequence[int]) -> None:
+        """Give every row the step counts (:func:`count_step`) a row, and a free slot for its value."""
+        ts, rs = self.transition_store, self.reward_store
+        for key, parent_digits, value_digits in self._plan[action]:
+            parent = 0
+            for f, stride in parent_digits:
+                parent += state[f] * stride
+            row = self.transitions[key]._row(parent)
+            if ts.counts[row, -1]:  # every slot used: is the value among them?
+                value = 0
+                for f, stride in value_digits:
+                    value += next_state[f] * stride
+                if value not in ts.values[row].tolist():
+                    ts.widen(ts.slots + 1)
+        parent = outcome = 0
+        for f, stride in self._reward_plan[action]:
+            parent += state[f] * stride
+            outcome += next_state[f] * stride
+        row = self.rewards[action]._row(parent)
+        if rs.outcome_n[row, -1] and outcome not in rs.outcomes[row].tolist():
+            rs.widen(rs.slots + 1)
+
+    def _changed(self, key: tuple[int, int] | None, action: int, parent: int, flags: int) -> None:
+        """A row's published model changed (or it reached a node's raised threshold): the
+        version counters move and every node reading the row marks it (``key`` None: the reward
+        row of ``action``)."""
+        structural, raised = bool(flags & STRUCTURAL), bool(flags & RAISED)
+        self.version += 1
+        self.structure_version += structural or raised
+        self.reweights += bool(flags & CHANGED) and not structural
+        if key is None:
+            for node in self.subscribers:
+                node.reward_changed(action, parent)
+        else:
+            for node in self._readers.get(key, ()):
+                node.factor_changed(key, parent)
+
+    def _observe_tables(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool) -> None:
+        """:meth:`observe` table by table (new rows, parent learning's tests)."""
         for key, parent_digits, value_digits in self._plan[action]:
             parent = 0
             for f, stride in parent_digits:
@@ -471,6 +357,7 @@ class FactoredModel:
                 value += next_state[f] * stride
             table = self.transitions[key]
             changed = table.add(parent, value)
+            structural = table.structural
             if self.parents:
                 learner = self.parents.get(key)
                 if learner is not None:
@@ -480,13 +367,10 @@ class FactoredModel:
                         continue
                     if learner.selected is not None:  # planning reads the accepted subset's counts
                         table, changed, parent = learner.selected.counts, changed_in_use, bucket
+                        structural = table.structural
             raised = self._known_in_raised_node(table.total[table.row_of[parent]], self._readers.get(key, ()))
             if changed or raised:
-                self.version += 1
-                self.structure_version += table.structural or raised
-                self.reweights += changed and not table.structural
-                for node in self._readers.get(key, ()):
-                    node.factor_changed(key, parent)
+                self._changed(key, action, parent, CHANGED * changed | STRUCTURAL * structural | RAISED * raised)
         parent = outcome = 0
         for f, stride in self._reward_plan[action]:
             parent += state[f] * stride
@@ -496,11 +380,7 @@ class FactoredModel:
         changed = rewards.add(parent, float(reward), bool(terminated), outcome)
         raised = self._known_in_raised_node(rewards.total[rewards.row_of[parent]], self.subscribers)
         if changed or raised:
-            self.version += 1
-            self.structure_version += rewards.n_known != known_before or raised
-            self.reweights += changed and rewards.n_known == known_before
-            for node in self.subscribers:
-                node.reward_changed(action, parent)
+            self._changed(None, action, parent, CHANGED * changed | STRUCTURAL * (rewards.n_known != known_before) | RAISED * raised)
 
     def _source(self, key: tuple[int, int]) -> FactorSource:
         """What planning reads for ``key``: the accepted parent subset's counts, else Theorem 1's."""
@@ -706,7 +586,21 @@ class NodeModel:
         self.goal_directed = bool(goal_directed and self.has_goal)
         self.slack, self.reach_slack = planning.goal_slacks(tol, gamma) if self.goal_directed else (planning.TIE, planning.TIE_REACH)
         self.reach_unknown = float(reach_unknown)
-        del digits, shared
+        # the distinct parent-value arrays as rows of one array (the kernel's ``stack``), each
+        # use reading its row: the same memory, in one piece
+        arrays = list(shared.values())
+        self._stack = np.stack(arrays) if arrays else np.zeros((0, self.n_states), dtype=np.int64)
+        row_of = {id(array): u for u, array in enumerate(arrays)}
+        self._stack_use = np.array([[row_of[id(index)] for _, index in per_comp] for per_comp in self.parent_index], dtype=np.int64)
+        self._stack_use = self._stack_use.reshape(len(self.actions), len(self.components))
+        self._reward_use = np.array([row_of[id(index)] for index in self.reward_index], dtype=np.int64)
+        views = list(self._stack)  # one view a row: uses of one array stay one object (they share one sort)
+        self.parent_index = [[(key, views[row_of[id(index)]]) for key, index in per_comp] for per_comp in self.parent_index]
+        self.reward_index = [views[u] for u in self._reward_use.tolist()]
+        self._offsets = np.concatenate(self.component_offset) if self.component_offset else np.zeros(0, dtype=np.int64)
+        self._offset_start = np.cumsum([0] + [len(o) for o in self.component_offset[:-1]]).astype(np.int64)
+        self._tables_for = -1  # the model's sources_version the kernel's table arrays were read for
+        del digits, shared, arrays
         S, A = self.n_states, len(self.actions)
         self.nxt = np.zeros((S, A, 1), dtype=np.int32)  # state indices: below MAX_NODE_STATES
         self.prob = np.zeros((S, A, 1), dtype=np.float64)
@@ -832,8 +726,46 @@ class NodeModel:
 
     # -- assembly (Theorem 1) and planning -----------------------------------------------------
 
+    def _kernel_tables(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per (local action, component): the store table id and index start of the counts in
+        use, for :func:`assemble_rows`; ``None`` where a factor reads a parent subset (its values
+        are projected) or a table has no dense index (then :meth:`_assemble_arrays` assembles)."""
+        if self._tables_for != self.model.sources_version:
+            sources = [[self.model.sources[key] for key, _ in per_comp] for per_comp in self.parent_index]
+            plain = all(src.identity and src.table.index_start >= 0 for per in sources for src in per)
+            plain = plain and all(r.index_start >= 0 for r in self.model.rewards)
+            shape = (len(self.actions), len(self.components))
+            self._tables = (
+                np.array([[src.table.t for src in per] for per in sources], dtype=np.int64).reshape(shape),
+                np.array([[src.table.index_start for src in per] for per in sources], dtype=np.int64).reshape(shape),
+            ) if plain else None
+            self._tables_for = self.model.sources_version
+        return self._tables
+
     def _assemble(self, j: int, states: np.ndarray) -> None:
-        """Recompute the rows (states, action j) from the counts: Theorem 1's product."""
+        """Recompute the rows (states, action j) from the counts: Theorem 1's product (compiled,
+        :func:`assemble_rows`, where every factor reads its own table), then relink them."""
+        tables = self._kernel_tables()
+        if tables is None:
+            self._assemble_arrays(j, states)
+        else:
+            a = int(self.actions[j])
+            rewards, ts, rs = self.model.rewards[a], self.model.transition_store, self.model.reward_store
+            while True:
+                changes = assemble_rows(
+                    states, j, self.m_local, self.learned_termination, self._stack_use, self._stack, self._offsets, self._offset_start,
+                    tables[0], tables[1], ts.index, ts.total, ts.values, ts.probs, ts.width, int(self._reward_use[j]), rewards.index_start,
+                    rs.index, rs.total, rs.mean_reward, rs.outcomes, rs.outcome_published, rs.outcome_prob, rs.done_prob,
+                    self.nxt, self.prob, self.reward, self.known,
+                )
+                if changes >= 0:
+                    break
+                self._widen(-changes)
+            self.known_changes += changes
+        planning.relink(self.task_model(), self.links, states, j)
+
+    def _assemble_arrays(self, j: int, states: np.ndarray) -> None:
+        """:meth:`_assemble` in numpy, for any source of counts (a parent subset's too)."""
         a = int(self.actions[j])
         rewards = self.model.rewards[a]
         reward_rows = rewards.lookup(self.reward_index[j][states])
@@ -846,7 +778,8 @@ class NodeModel:
             table = source.table
             rows = table.lookup(source.project(index[states]))
             known &= table.total[rows] >= self.m_local
-            values, probs = offset[table.values[rows]], table.probs[rows]
+            width = table.width  # the table's own slots (its store's rows may have more, all empty)
+            values, probs = offset[table.values[rows, :width]], table.probs[rows, :width]
             if values.shape[1] == 1:
                 nxt = nxt + values
                 prob = prob * probs
@@ -873,7 +806,6 @@ class NodeModel:
         self.reward[states, j] = reward
         self.known_changes += int(np.count_nonzero(self.known[states, j] != known))
         self.known[states, j] = known
-        planning.relink(self.task_model(), self.links, states, j)
 
     def _widen(self, width: int) -> None:
         """Grow the branching B of the stored model (a stochastic factor was seen)."""
@@ -947,8 +879,10 @@ class NodeModel:
         (Algorithm 1, lines 22-24: the learner's path)."""
         if self._has_dirty:
             self.plan()
-        s = self.state_index(state)
-        j = planning.greedy_action(self.task_model(), self.values, self.reach, s)
+        j = planning.greedy_action_of(
+            self.nxt, self.prob, self.reward, self.known, self.terminal, self.gamma, self.v_max, self.goal_directed, self.slack,
+            self.reach_slack, self.reach_unknown, self.values, self.reach, self.state_index(state),
+        )
         return int(self.actions[j])
 
     def planned(self) -> NodeModel:

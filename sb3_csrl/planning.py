@@ -251,3 +251,11 @@ def greedy_choice(q: np.ndarray, reach_q: np.ndarray, model: TaskModel) -> np.nd
     reach_q = np.where(eligible, reach_q, -1.0)
     best_reach = reach_q.max(axis=1, keepdims=True)
     return np.argmax(eligible & (reach_q >= best_reach - model.reach_slack), axis=1)
+
+
+@njit(cache=True)
+def greedy_action_of(nxt, prob, reward, known, terminal, gamma, v_max, goal_directed, slack, reach_slack, reach_unknown, values, reach, s):  # pragma: no cover - compiled
+    """:func:`greedy_action` with the node's arrays passed one by one: the learner's per-step
+    call (a bundle costs more to pass in from Python than its arrays do)."""
+    model = TaskModel(nxt, prob, reward, known, terminal, gamma, v_max, goal_directed, slack, reach_slack, reach_unknown)
+    return greedy_action(model, values, reach, s)

@@ -152,36 +152,29 @@ class PackedRootModel:
         self._sources_version = self.model.sources_version
 
     def refresh(self) -> RootArrays:
-        """Re-pack the count tables if the model changed since the last packing."""
-        if self.version == self.model.version:
-            return self.arrays
+        """The model's count stores as the kernels read them: the arrays themselves (no copy),
+        re-bundled when the parents in use changed or a store replaced an array (it grew)."""
         if self._sources_version != self.model.sources_version:
             self._read_parents()
+        stores = (self.model.transition_store, self.model.reward_store)
+        stamp = (self._sources_version, *(store.generation for store in stores))
+        if self.version == stamp:
+            return self.arrays
+        ts, rs = stores
         tables = [self.model.sources[key].table for key in self.keys]
-        sizes = [len(t) + 1 for t in tables]
-        width = max(t.values.shape[1] for t in tables)
-        rewards = self.model.rewards
-        r_sizes = [len(r) + 1 for r in rewards]
-        r_width = max(r.outcomes.shape[1] for r in rewards)
         self.arrays = RootArrays(
             **self._structure,
-            index_offset=np.cumsum([0] + [t.domain for t in tables[:-1]]).astype(np.int64),
-            index=np.concatenate([t.dense for t in tables]).astype(np.int64),  # the subsets' domains are smaller
-            row_offset=np.cumsum([0] + sizes[:-1]).astype(np.int64),
-            total=np.concatenate([t.total[:n] for t, n in zip(tables, sizes)]),
-            values=np.concatenate([_pad(t.values[:n], width) for t, n in zip(tables, sizes)]),
-            probs=np.concatenate([_pad(t.probs[:n], width) for t, n in zip(tables, sizes)]),
-            r_index_offset=np.cumsum([0] + [r.domain for r in rewards[:-1]]).astype(np.int64),
-            r_index=np.concatenate([r.dense for r in rewards]).astype(np.int64),
-            r_row_offset=np.cumsum([0] + r_sizes[:-1]).astype(np.int64),
-            r_total=np.concatenate([r.total[:n] for r, n in zip(rewards, r_sizes)]),
-            r_mean=np.concatenate([r.mean_reward[:n] for r, n in zip(rewards, r_sizes)]),
-            r_done=np.concatenate([r.done_prob[:n] for r, n in zip(rewards, r_sizes)]),
-            r_outcomes=np.concatenate([_pad(r.outcomes[:n], r_width) for r, n in zip(rewards, r_sizes)]),
-            r_outcome_published=np.concatenate([_pad(r.outcome_published[:n], r_width) for r, n in zip(rewards, r_sizes)]),
-            r_outcome_prob=np.concatenate([_pad(r.outcome_prob[:n], r_width) for r, n in zip(rewards, r_sizes)]),
+            index_offset=np.array([t.index_start for t in tables], dtype=np.int64),
+            index=ts.index,
+            row_offset=np.zeros(len(tables), dtype=np.int64),  # rows are the store's
+            total=ts.total, values=ts.values, probs=ts.probs,
+            r_index_offset=np.array([r.index_start for r in self.model.rewards], dtype=np.int64),
+            r_index=rs.index,
+            r_row_offset=np.zeros(len(self.model.rewards), dtype=np.int64),
+            r_total=rs.total, r_mean=rs.mean_reward, r_done=rs.done_prob,
+            r_outcomes=rs.outcomes, r_outcome_published=rs.outcome_published, r_outcome_prob=rs.outcome_prob,
         )
-        self.version = self.model.version
+        self.version = stamp
         return self.arrays
 
     def static_factors(self) -> np.ndarray:
@@ -206,21 +199,17 @@ class PackedRootModel:
             if not set(comp) <= set(parents):
                 static[fi] = False  # the next value does not depend on the current one
                 continue
-            keys = np.fromiter(table.row_of, dtype=np.int64, count=n)  # parent value of rows 1..n
+            keys, rows = table.keys(), table.rows()  # the parent value of each row
             pstride = dict(zip(parents, mixed_radix(nvec, parents).tolist()))
             current = np.zeros(n, dtype=np.int64)
             for f, st in zip(comp, mixed_radix(nvec, comp).tolist()):
                 current += ((keys // pstride[f]) % nvec[f]) * st
-            probs = table.probs[1 : n + 1]
+            probs = table.probs[rows]
             best = probs.argmax(axis=1)
-            same = (probs[np.arange(n), best] >= 1.0 - 1e-12) & (table.values[1 : n + 1][np.arange(n), best] == current)
-            static[fi] = bool(np.all(same | ~table.known[1 : n + 1]))
+            same = (probs[np.arange(n), best] >= 1.0 - 1e-12) & (table.values[rows, best] == current)
+            static[fi] = bool(np.all(same | ~table.known[rows]))
         self._static, self._static_version = static, self.model.version
         return static
-
-
-def _pad(array: np.ndarray, width: int) -> np.ndarray:
-    return array if array.shape[1] == width else np.pad(array, ((0, 0), (0, width - array.shape[1])))
 
 
 @dataclass

@@ -15,7 +15,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-import sb3_csrl.model as model_mod
+import sb3_csrl.counts as counts_mod
 from sb3_csrl.hierarchy import Fragment, Hierarchy, Task
 from sb3_csrl.model import FactoredModel, NodeModel, RewardCounts, TransitionCounts
 
@@ -31,7 +31,7 @@ V_MAX = R_MAX / (1.0 - GAMMA)
 @pytest.fixture(params=["dense", "sorted"])
 def index_mode(request, monkeypatch):
     if request.param == "sorted":
-        monkeypatch.setattr(model_mod, "DENSE_INDEX_LIMIT", 4)
+        monkeypatch.setattr(counts_mod, "DENSE_INDEX_LIMIT", 4)
     return request.param
 
 
@@ -186,7 +186,7 @@ def test_transition_counts_empty_round_trip(index_mode):
 
 def test_sorted_index_large_domain():
     # a parent domain above DENSE_INDEX_LIMIT (the default) uses the sorted index
-    domain = model_mod.DENSE_INDEX_LIMIT * 4
+    domain = counts_mod.DENSE_INDEX_LIMIT * 4
     t = TransitionCounts(1, domain)
     assert t.dense is None
     keys = [domain - 1, 0, 12345, domain // 2, 7]

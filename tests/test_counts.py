@@ -1,0 +1,110 @@
+"""The compiled count updates and Theorem 1's compiled product against their table-by-table
+and numpy forms, on random hierarchies and random (stochastic) factored MDPs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from factored_mdp import FactoredMDP, hierarchies
+from sb3_csrl.counts import REPLAN_DELTA, TransitionCounts, pairwise_sum
+from sb3_csrl.model import FactoredModel, NodeModel
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 8, 9, 15, 16, 17, 100, 128, 129, 300, 1000])
+def test_pairwise_sum_is_numpys_sum(n):
+    rng = np.random.default_rng(n)
+    for _ in range(50):
+        a = rng.random(n) * rng.choice([1e-6, 1.0, 1e6], size=n)
+        assert pairwise_sum(a, 0, n) == a.sum()  # bit for bit: what the array expression published
+
+
+def _feed(model: FactoredModel, mdp: FactoredMDP, seed: int, steps: int) -> None:
+    """``steps`` transitions sampled from the true model, from random states."""
+    h = mdp.hierarchy
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        state = [int(rng.integers(n)) for n in h.nvec]
+        a = int(rng.integers(h.n_actions))
+        outcomes = mdp.outcomes(state, a)
+        i = rng.choice(len(outcomes), p=[p for _, p, _ in outcomes])
+        next_state, _, end = outcomes[i]
+        model.observe(state, a, mdp.reward_of(state, a), list(next_state), bool(rng.random() < end))
+
+
+@settings(max_examples=25, deadline=None)
+@given(hierarchies(), st.integers(0, 2**16), st.booleans(), st.integers(1, 3))
+def test_compiled_step_counts_as_table_by_table(hierarchy, seed, stochastic, m):
+    """One compiled call per step (count_step) leaves every count, published value, version
+    counter and node mark exactly as counting each table in turn does."""
+    mdp = FactoredMDP.random(hierarchy, seed, stochastic)
+    compiled, tables = FactoredModel(hierarchy, m), FactoredModel(hierarchy, m)
+    assert compiled._step_plan is not None
+    tables._step_plan = None  # the table-by-table path
+    nodes = [NodeModel(model, "root", gamma=0.9, v_max=10.0) for model in (compiled, tables)]
+    _feed(compiled, mdp, seed, 150)
+    _feed(tables, mdp, seed, 150)
+    for node in nodes:  # a stuck task's threshold: rows reaching it become known there (RAISED)
+        node.raise_threshold()
+    _feed(compiled, mdp, seed + 1, 150)
+    _feed(tables, mdp, seed + 1, 150)
+    a, b = compiled.state_dict(), tables.state_dict()
+    assert a.keys() == b.keys()
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert (compiled.version, compiled.structure_version, compiled.reweights) == (tables.version, tables.structure_version, tables.reweights)
+    np.testing.assert_array_equal(nodes[0].pending_rows(), nodes[1].pending_rows())
+
+
+@settings(max_examples=25, deadline=None)
+@given(hierarchies(), st.integers(0, 2**16), st.booleans(), st.integers(1, 2))
+def test_compiled_product_is_the_numpy_product(hierarchy, seed, stochastic, m):
+    """assemble_rows gives every node row (next states, probabilities, reward, known) exactly
+    as the numpy assembly, stochastic factors and learned termination included."""
+    mdp = FactoredMDP.random(hierarchy, seed, stochastic)
+    model = FactoredModel(hierarchy, m)
+    _feed(model, mdp, seed, 200)
+    for name in ["root", *(n.name for n in hierarchy.nodes if not hierarchy.is_composite(n.name))]:
+        try:
+            compiled, numpy_node = (NodeModel(model, name, gamma=0.9, v_max=10.0) for _ in range(2))
+        except ValueError:
+            continue  # a node whose parents leave its features (refused: not what is tested here)
+        numpy_node._kernel_tables = lambda: None
+        compiled.rebuild()
+        numpy_node.rebuild()
+        for field in ("nxt", "prob", "reward", "known", "values"):
+            np.testing.assert_array_equal(getattr(compiled, field), getattr(numpy_node, field), err_msg=f"{name}.{field}")
+        assert compiled.known_changes == numpy_node.known_changes
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("m", [1, 3])
+def test_published_distribution_moves_only_past_replan_delta(seed, m):
+    """A row publishes its empirical distribution when it becomes known (``m`` samples) and
+    again only once that moved more than REPLAN_DELTA in L1 from the published one (a reference
+    in plain Python, fraction by fraction)."""
+    rng = np.random.default_rng(seed)
+    values = rng.choice(3, size=600, p=rng.dirichlet([1, 1, 1])).tolist()
+    table = TransitionCounts(m, 1)
+    counts = [0, 0, 0]
+    order: list[int] = []  # the slots: values in the order first seen
+    published = None
+    for value in values:
+        table.add(0, value)
+        if value not in order:
+            order.append(value)
+        counts[value] += 1
+        n = sum(counts)
+        empirical = [counts[v] / n for v in order]
+        if n >= m:
+            if published is None:
+                published = empirical
+            else:
+                old = published + [0.0] * (len(empirical) - len(published))
+                if sum(abs(e - p) for e, p in zip(empirical, old)) > REPLAN_DELTA:
+                    published = empirical
+        row = table.row_of[0]
+        got = table.probs[row, : len(order)].tolist()
+        assert got == (published + [0.0] * (len(order) - len(published)) if published is not None else [0.0] * len(order))
