@@ -271,13 +271,37 @@ class LeanDummyVecEnv(DummyVecEnv):
         return super()._obs_from_buf()
 
 
+class SettingView:
+    """``model.<name>``: the setting of ``model.settings`` (read-only: settings are fixed when the
+    model is built; give another value to the constructor or to ``load(path, name=value)``)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj: Any, owner: Any = None) -> Any:
+        if obj is None:
+            return self
+        return getattr(obj.settings, self.name)
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        raise AttributeError(
+            f"{self.name} is a setting of {type(obj).__name__}.settings, fixed when the model is built: pass "
+            f"{self.name}=... to {type(obj).__name__}(...) or to {type(obj).__name__}.load(path, {self.name}=...)"
+        )
+
+
 class TabularModelBased(BaseAlgorithm):
     """Base of the tabular model-based algorithms: a ``core`` learner fed by every env, exact saves.
 
+    The learner's settings are one frozen object, ``self.settings`` (of ``settings_class``, a
+    :class:`sb3_csrl.settings.TabularSettings`), each also read as ``self.<name>``. ``save`` writes
+    it into the zip's data as JSON under ``<log_prefix>_settings`` (its callables pickled under
+    their own names, as SB3 saves objects); ``load`` builds it again from there, from the
+    separate keys of older formats and from ``load(**kwargs)``, checked once.
+
     :param policy: the policy alias (``"TabularPolicy"``), or the env when ``env`` is omitted
     :param env: the environment (gymnasium env, VecEnv with any number of envs, or registered id)
-    :param m: exploration threshold: visits before a pair is known
-    :param gamma: discount factor, in (0, 1)
+    :param settings: the learner's settings, checked (``r_max`` may still be ``None``)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"TabularPolicy": TabularPolicy}
@@ -290,13 +314,20 @@ class TabularModelBased(BaseAlgorithm):
     """Prefix of the algorithm's own logger keys (``csrl/known_fraction``, ...)."""
     display_name: ClassVar[str] = "CSRL"
     display_article: ClassVar[str] = "a"  # "a CSRL model", "an R-MAXQ model"
+    settings_class: ClassVar[type]  # a sb3_csrl.settings.TabularSettings; its fields are read as self.<name>
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        settings_class = cls.__dict__.get("settings_class")
+        if settings_class is not None:
+            for name in settings_class.names():
+                setattr(cls, name, SettingView(name))
 
     def __init__(
         self,
         policy: str | type[BasePolicy] | GymEnv,
         env: GymEnv | str | None,
-        m: int,
-        gamma: float,
+        settings: Any,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -305,7 +336,7 @@ class TabularModelBased(BaseAlgorithm):
         learning_rate: float = 0.0,
     ) -> None:
         policy, env = split_policy_env(type(self), policy, env)
-        m, gamma = check_positive_int("m (the exploration threshold)", m), check_gamma(gamma)
+        self.settings = settings
         seed, verbose = check_seed(seed), check_verbose(verbose)
         stats_window_size = check_positive_int("stats_window_size", stats_window_size)
         tensorboard_log = check_folder("tensorboard_log", tensorboard_log)
@@ -322,8 +353,6 @@ class TabularModelBased(BaseAlgorithm):
             support_multi_env=True,  # one model learns from every env's transitions
             seed=seed,
         )
-        self.m = int(m)
-        self.gamma = float(gamma)
         self._rng_state: dict[str, Any] | None = None
         self._warned_r_max = False
         self._allow_callables = True  # the hierarchy spec is the caller's own; load(safe=True) sets False
@@ -332,14 +361,25 @@ class TabularModelBased(BaseAlgorithm):
         """One validation of every setting, wherever it came from (the constructor, a saved
         file's data, ``load(**kwargs)``): run first thing in ``_setup_model``, before anything
         is built from them. Subclasses check their own settings on top."""
-        self.m = check_positive_int("m (the exploration threshold)", self.m)
-        self.gamma = check_gamma(self.gamma)
+        self._take_settings()
         self.seed = check_seed(self.seed)
         self.verbose = check_verbose(self.verbose)
         self.tensorboard_log = check_folder("tensorboard_log", self.tensorboard_log)
         self._stats_window_size = check_positive_int("stats_window_size", self._stats_window_size)
-        if getattr(self, "r_max", None) is not None:
-            self.r_max = check_finite("r_max (the largest one-step reward)", self.r_max)
+
+    def _take_settings(self) -> None:
+        """Fold the settings that ``load`` put in ``__dict__`` into one new ``self.settings``,
+        checked once: the file's ``<log_prefix>_settings`` (formats that save it; older ones
+        saved every setting under its own name, as do callable settings), then any setting
+        under its own name (those keys, ``load(**kwargs)``). A new model has none of them."""
+        saved = self.__dict__.pop(self._settings_key(), None)
+        given = {name: self.__dict__.pop(name) for name in self.settings_class.names() if name in self.__dict__}
+        if saved is None and not given:
+            return
+        if saved is not None and not isinstance(saved, dict):
+            raise ValueError(f"{self._settings_key()} must be a JSON object of setting -> value, got {saved!r}")
+        base = self.settings.to_dict() if saved is None else saved  # older formats: the constructor's defaults
+        self.settings = self.settings_class.from_dict({**base, **given})
 
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
@@ -594,8 +634,12 @@ class TabularModelBased(BaseAlgorithm):
     def _algorithm_key(cls) -> str:
         return f"{cls.log_prefix}_algorithm"
 
+    @classmethod
+    def _settings_key(cls) -> str:
+        return f"{cls.log_prefix}_settings"
+
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_allow_callables", "_loading"]
+        return [*super()._excluded_save_params(), "_allow_callables", "_loading", "settings"]
 
     def save(self, path: str | os.PathLike | Any, exclude: Any = None, include: Any = None) -> None:
         """Save atomically: the zip is written beside ``path`` (through a symlink: beside its
@@ -603,10 +647,23 @@ class TabularModelBased(BaseAlgorithm):
         leaves the previous file whole. An existing file keeps its mode and, where permitted,
         its owner; a new one gets the umask's mode. A crashed save's temporary file is removed
         by the next save to the same path. (A hard link to the old file keeps the old model:
-        replacing a file atomically gives it a new inode.)"""
+        replacing a file atomically gives it a new inode.)
+
+        The settings go into the zip's data as JSON (``<log_prefix>_settings``); a callable
+        setting (an ``epsilon`` schedule, a callable ``task_order``) is pickled under its own
+        name, as SB3 saves any object, and ``load(safe=True)`` needs it given."""
         self._rng_state = self.rng.bit_generator.state
         setattr(self, self._format_key(), self.format_version)
         setattr(self, self._algorithm_key(), type(self).__name__)
+        entries = {self._settings_key(): self.settings.json_dict(), **self.settings.callables()}
+        self.__dict__.update(entries)  # SB3's save writes __dict__; they leave it again below
+        try:
+            self._save_atomically(path, exclude, include)
+        finally:
+            for key in entries:
+                self.__dict__.pop(key, None)
+
+    def _save_atomically(self, path: str | os.PathLike | Any, exclude: Any, include: Any) -> None:
         if not isinstance(path, (str, os.PathLike)):
             super().save(path, exclude, include)
             return

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
@@ -12,32 +13,19 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import ConstantSchedule
 
-from sb3_csrl.common import TabularModelBased, check_finite, resolve_r_max
+from sb3_csrl.common import TabularModelBased, resolve_r_max
 from sb3_csrl.execution import CSRLCore
 from sb3_csrl.hierarchy import Hierarchy, HierarchyError
+from sb3_csrl.settings import (  # noqa: F401  (check_epsilon, check_task_order: also reached through here)
+    CompositePlanning,
+    CSRLSettings,
+    Exploration,
+    Planning,
+    TaskSelectionMode,
+    check_epsilon,
+    check_task_order,
+)
 from sb3_csrl.wrappers import find_hierarchy
-
-
-def check_epsilon(epsilon: Any) -> float | Schedule:
-    """An exploration rate: a probability in [0, 1], or an SB3 schedule (a callable)."""
-    if callable(epsilon):
-        return epsilon
-    number = check_finite("epsilon (the exploration rate)", epsilon)
-    if not 0.0 <= number <= 1.0:
-        raise ValueError(f"epsilon (the exploration rate) must be a probability in [0, 1] or a schedule, got {epsilon!r}")
-    return number
-
-
-def check_task_order(task_order: Any) -> list[str] | Callable[[dict[str, int]], str] | None:
-    """``task_order`` as a list of task names (or the callable, or ``None``); a single string is
-    refused rather than read as its letters."""
-    if task_order is None or callable(task_order):
-        return task_order
-    if isinstance(task_order, (str, bytes)) or not isinstance(task_order, Sequence):
-        raise ValueError(f"task_order must be a list of root task names (or a callable state dict -> name), got {task_order!r}")
-    if not all(isinstance(name, str) for name in task_order):
-        raise ValueError(f"task_order must be a list of root task names, got {list(task_order)!r}")
-    return list(task_order)
 
 
 class CSRL(TabularModelBased):
@@ -75,6 +63,8 @@ class CSRL(TabularModelBased):
     :param smdp_refresh: real steps after which cached simulations are redone (they are
         also redone whenever a pair becomes known)
     :param max_smdp_states: states one task-selection SMDP expands at most
+    :param max_cache: entries one parent node caches at most (simulated outcomes, applicable
+        tasks, values per state); a cache that grows beyond it is emptied and refilled
     :param stuck_patience: steps a running task may go without learning anything before its
         threshold m is raised by one for that task (``None``: never; see
         :meth:`CSRLCore._watch_progress`)
@@ -109,38 +99,50 @@ class CSRL(TabularModelBased):
     :param verbose: 0 silent, 1 training figures, 2 debug
     :param seed: seed for the environment and CSRL's random generator
     :param device: accepted for SB3 compatibility; CSRL runs on the CPU
+    :param learning_rate: accepted for SB3 and rl-zoo compatibility (rl-zoo passes one); a tabular model has none
     :param _init_setup_model: build the model at construction (SB3's ``load`` passes False)
+
+    The settings (``m`` to ``goal_directed`` above, without ``dbn``, ``hierarchy`` and
+    ``allow_callables``) become one frozen :class:`sb3_csrl.settings.CSRLSettings`, checked
+    once, where each has its default: ``model.settings``, each also read as ``model.<name>``.
+    It is saved as JSON in the zip's data; a callable ``epsilon`` or ``task_order`` has no
+    JSON form and is pickled as SB3 saves objects (``load(safe=True)`` then needs it given).
     """
 
-    format_version = 5  # saved as ``csrl_format_version``; 2: termination learned per landing value, 3: parent learning, 4: goal-directed reach, 5: running tasks per env
+    # saved as ``csrl_format_version``; 2: termination learned per landing value, 3: parent learning,
+    # 4: goal-directed reach, 5: running tasks per env, 6: the settings as one JSON object
+    # (``csrl_settings``; formats 2-5 saved each under its own name, and load as before)
+    format_version = 6
     min_format_version = 2
+    settings_class: ClassVar[type[CSRLSettings]] = CSRLSettings
+    settings: CSRLSettings
 
     def __init__(
         self,
         policy: str | type[BasePolicy] | GymEnv = "TabularPolicy",
         env: GymEnv | str | None = None,
-        m: int = 1,
-        gamma: float = 0.99,
-        r_max: float | None = None,
-        planning: str = "hierarchical",
-        task_selection: str = "simulation",
-        num_sim: int = 10,
-        num_steps: int = 1000,
-        smdp_refresh: int = 1000,
-        max_smdp_states: int = 500,
-        stuck_patience: int | None = 300,
-        tol: float = 1e-6,
-        exploration: str = "rmax",
-        epsilon: float | Schedule = 0.1,
-        unknown_value: float = 0.0,
-        composite_planning: str = "smdp",
-        task_order: Sequence[str] | Callable[[dict[str, int]], str] | None = None,
-        smdp_m: int | None = None,
+        m: int = CSRLSettings.m,
+        gamma: float = CSRLSettings.gamma,
+        r_max: float | None = CSRLSettings.r_max,
+        planning: Planning = CSRLSettings.planning,
+        task_selection: TaskSelectionMode = CSRLSettings.task_selection,
+        num_sim: int = CSRLSettings.num_sim,
+        num_steps: int = CSRLSettings.num_steps,
+        smdp_refresh: int = CSRLSettings.smdp_refresh,
+        max_smdp_states: int = CSRLSettings.max_smdp_states,
+        stuck_patience: int | None = CSRLSettings.stuck_patience,
+        tol: float = CSRLSettings.tol,
+        exploration: Exploration = CSRLSettings.exploration,
+        epsilon: float | Schedule = CSRLSettings.epsilon,
+        unknown_value: float = CSRLSettings.unknown_value,
+        composite_planning: CompositePlanning = CSRLSettings.composite_planning,
+        task_order: Sequence[str] | Callable[[dict[str, int]], str] | None = CSRLSettings.task_order,
+        smdp_m: int | None = CSRLSettings.smdp_m,
         dbn: Mapping[str, Mapping[str, Sequence[str]]] | None = None,
         hierarchy: Hierarchy | None = None,
-        parent_learning: bool | str | None = None,
-        parent_learning_kwargs: dict[str, Any] | None = None,
-        goal_directed: bool = True,
+        parent_learning: bool | str | None = CSRLSettings.parent_learning,
+        parent_learning_kwargs: dict[str, Any] | None = CSRLSettings.parent_learning_kwargs,
+        goal_directed: bool = CSRLSettings.goal_directed,
         allow_callables: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -148,32 +150,22 @@ class CSRL(TabularModelBased):
         seed: int | None = None,
         device: th.device | str = "cpu",
         learning_rate: float = 0.0,
+        max_cache: int = CSRLSettings.max_cache,
         _init_setup_model: bool = True,
     ) -> None:
-        # Every setting is checked by _check_settings when _setup_model runs (for a loaded
-        # model too); the core's own (planning ... smdp_m) where the core uses them.
-        epsilon, task_order = check_epsilon(epsilon), check_task_order(task_order)
+        settings = CSRLSettings(  # checked here, once (a loaded model's: in _setup_model)
+            m=m, gamma=gamma, r_max=r_max, tol=tol, planning=planning, task_selection=task_selection, num_sim=num_sim,
+            num_steps=num_steps, smdp_refresh=smdp_refresh, max_smdp_states=max_smdp_states, max_cache=max_cache,
+            stuck_patience=stuck_patience, exploration=exploration, epsilon=epsilon, unknown_value=unknown_value,
+            composite_planning=composite_planning, task_order=task_order, smdp_m=smdp_m, parent_learning=parent_learning,
+            parent_learning_kwargs=parent_learning_kwargs, goal_directed=goal_directed,
+        )
         if hierarchy is not None and not isinstance(hierarchy, Hierarchy):
             if not isinstance(hierarchy, Mapping):
                 raise TypeError(f"hierarchy must be a sb3_csrl.Hierarchy (or its to_dict() description), got {type(hierarchy).__name__}")
             hierarchy = Hierarchy.from_dict(hierarchy, allow_callables=allow_callables)
-        super().__init__(policy, env, m, gamma, stats_window_size, tensorboard_log, verbose, seed, device, learning_rate)
+        super().__init__(policy, env, settings, stats_window_size, tensorboard_log, verbose, seed, device, learning_rate)
         self._check_env_given(_init_setup_model)
-        self.planning = planning
-        self.task_selection = task_selection
-        self.num_sim, self.num_steps = num_sim, num_steps
-        self.smdp_refresh, self.max_smdp_states = smdp_refresh, max_smdp_states
-        self.stuck_patience = stuck_patience
-        self.tol = tol
-        self.exploration = exploration
-        self.epsilon = epsilon
-        self.unknown_value = unknown_value
-        self.composite_planning = composite_planning
-        self.task_order = task_order
-        self.smdp_m = smdp_m
-        self.parent_learning = parent_learning
-        self.parent_learning_kwargs = None if parent_learning_kwargs is None else dict(parent_learning_kwargs)
-        self.goal_directed = goal_directed
         fell_back = False
         if self.env is not None:
             hierarchy = hierarchy if hierarchy is not None else find_hierarchy(self.env)
@@ -191,7 +183,9 @@ class CSRL(TabularModelBased):
                 hierarchy = hierarchy.with_dbn(dbn)
             self._check_spaces(hierarchy)
             self.hierarchy_spec = hierarchy.to_dict()
-        self.r_max = resolve_r_max(r_max, hierarchy, type(self).__name__, "Hierarchy", flat_default=fell_back)
+        resolved = resolve_r_max(settings.r_max, hierarchy, type(self).__name__, "Hierarchy", flat_default=fell_back)
+        if resolved != settings.r_max:
+            self.settings = dataclasses.replace(settings, r_max=resolved)
         if _init_setup_model:
             self._setup_model()
 
@@ -208,28 +202,14 @@ class CSRL(TabularModelBased):
 
     # -- SB3 hooks -----------------------------------------------------------------------------------
 
-    def _check_settings(self) -> None:
-        super()._check_settings()
-        self.epsilon = check_epsilon(self.epsilon)
-        self.task_order = check_task_order(self.task_order)
-
     def _setup_model(self) -> None:
         self._check_settings()
-        self.exploration_schedule = self.epsilon if callable(self.epsilon) else ConstantSchedule(float(self.epsilon))
+        epsilon = self.settings.epsilon
+        self.exploration_schedule = epsilon if callable(epsilon) else ConstantSchedule(float(epsilon))
         self.hierarchy = Hierarchy.from_dict(self.hierarchy_spec, allow_callables=self._allow_callables)
         self._check_spaces(self.hierarchy)
         self.set_random_seed(self._env_seed())
-        self.core = CSRLCore(
-            self.hierarchy, m=self.m, gamma=self.gamma, r_max=self.r_max, planning=self.planning, tol=self.tol,
-            task_selection=self.task_selection, num_sim=self.num_sim, num_steps=self.num_steps,
-            smdp_refresh=self.smdp_refresh, max_smdp_states=self.max_smdp_states, stuck_patience=self.stuck_patience,
-            seed=self.seed, exploration=self.exploration, unknown_value=self.unknown_value,
-            composite_planning=self.composite_planning, task_order=self.task_order, smdp_m=self.smdp_m,
-            parent_learning=getattr(self, "parent_learning", None), parent_learning_kwargs=getattr(self, "parent_learning_kwargs", None),
-            goal_directed=getattr(self, "goal_directed", True),
-        )
-        for name in ("num_sim", "num_steps", "smdp_refresh", "max_smdp_states", "stuck_patience", "tol", "unknown_value"):
-            setattr(self, name, getattr(self.core, name))  # as the core checked them: plain ints and floats (saved as JSON)
+        self.core = CSRLCore(self.hierarchy, self.settings, seed=self.seed)
         self._restore_rng()
         self.policy = self.policy_class(self.observation_space, self.action_space, self.core)
 

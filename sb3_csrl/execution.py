@@ -17,6 +17,7 @@ With several environments (a VecEnv of ``n_envs``), each has its own :class:`Exe
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,17 +26,17 @@ import numpy as np
 import torch as th
 
 from sb3_csrl.hierarchy import Hierarchy
-from sb3_csrl.common import check_choice, check_finite, check_positive_float, check_positive_int
 from sb3_csrl.model import FactoredModel, NodeModel, check_saved, optimistic_value
-from sb3_csrl.parents import ParentLearning
+from sb3_csrl.settings import (  # noqa: F401  (the modes: also reached through here)
+    COMPOSITE_PLANNING,
+    EXPLORATIONS,
+    PLANNINGS,
+    TASK_SELECTIONS,
+    CSRLSettings,
+)
 from sb3_csrl.simulation import PackedRootModel
 from sb3_csrl.smdp import SELECTION_MODES
 
-
-PLANNINGS = ("hierarchical", "global")
-TASK_SELECTIONS = tuple(SELECTION_MODES)  # the modes' one definition: sb3_csrl.smdp.SELECTION_MODES
-EXPLORATIONS = ("rmax", "epsilon_greedy")
-COMPOSITE_PLANNING = ("smdp", "flat")
 MAX_THRESHOLD_RAISES = 4
 NO_TASK_ACTION = 0
 """What ``predict`` returns in a state where no root task can start (the root's goal holds,
@@ -78,117 +79,56 @@ class Execution:
 class CSRLCore:
     """Everything CSRL learns: the factored counts, the node models and the running tasks.
 
-    Settings are keyword-only, with the defaults of :class:`sb3_csrl.CSRL`, and checked here
-    (once: :class:`CSRL` passes them on unchecked).
+    Its settings are one :class:`sb3_csrl.settings.CSRLSettings` (checked when it was made;
+    :class:`sb3_csrl.CSRL` builds it from its keywords), read as ``core.settings`` and, where the
+    core and its task selections run, as the attributes :attr:`SETTING_ATTRIBUTES` names.
+    ``CSRLCore(hierarchy, m=1, gamma=0.9, r_max=1.0)`` is short for ``CSRLCore(hierarchy,
+    CSRLSettings(m=1, gamma=0.9, r_max=1.0))``; keywords beside a settings object replace its
+    values. A parent selects its next task as ``task_selection`` says (``"simulation"``,
+    ``"smdp_rmax"``, ``"random"``, ``"fixed_order"`` or ``"input_sets"``: the modes of
+    :data:`sb3_csrl.smdp.SELECTION_MODES`).
 
     :param hierarchy: the task hierarchy
-    :param m: exploration threshold (visits before a parent-action pair is known)
-    :param gamma: discount factor
-    :param r_max: largest one-step reward (R-MAX optimism: unknown pairs are worth
-        ``r_max / (1 - gamma)``)
-    :param planning: ``"hierarchical"`` plans each leaf task over its own features
-        (Theorem 1) and selects tasks; ``"global"`` plans over all components (the paper's
-        improved Factored R-MAX), with termination from the root goal or learned
-    :param tol: value-iteration tolerance (a change below it is not propagated further), > 0
-    :param task_selection: a mode of :data:`sb3_csrl.smdp.SELECTION_MODES`: ``"simulation"``
-        (Algorithms 2 and 3), ``"smdp_rmax"``, ``"random"``, ``"fixed_order"`` or ``"input_sets"``
-    :param num_sim: rollouts per SimulateTask (one suffices where the model is deterministic)
-    :param num_steps: step limit of a simulated task (beyond it the simulation fails)
-    :param smdp_refresh: real steps after which cached simulations are redone
-    :param max_smdp_states: states one ConstructSMDP expands at most
-    :param max_cache: cached simulations per parent node at most
-    :param stuck_patience: steps a running task may go without any change to its known
-        pairs before its threshold is raised (``None``: never, the paper's fixed m)
+    :param settings: the settings, each documented on :class:`sb3_csrl.settings.CSRLSettings`
+        (``r_max`` must be given: the core cannot look it up)
     :param seed: seed of the learner's random generator (exploration draws, random task
         selection) and of the simulations' seeds
-    :param exploration: ``"rmax"`` (unknown pairs lead to the fictitious state worth
-        ``r_max / (1 - gamma)``) or ``"epsilon_greedy"`` (no optimism: unknown pairs are worth
-        ``unknown_value``, and a random action of the running task is taken with probability
-        ``epsilon``, which the algorithm sets before every step)
-    :param unknown_value: the value of an unknown pair under ``"epsilon_greedy"``
-    :param composite_planning: ``"smdp"`` (a composite task selects among its children) or
-        ``"flat"`` (every root child is planned over its own features as one task:
-        Multi-FRMAX's Factored R-MAX per room)
-    :param task_order: for ``"fixed_order"``: root children names in order, or a callable
-        ``state -> name`` (state as a feature-name -> value dict)
-    :param smdp_m: executions before an (state, task) pair is known under ``"smdp_rmax"``
-        (default ``m``)
-    :param parent_learning: ``None`` / ``False`` (Theorem 1's parents), ``True`` or a method
-        name: learn which of them each factor needs (:mod:`sb3_csrl.parents`)
-    :param parent_learning_kwargs: its settings (:class:`sb3_csrl.parents.ParentLearning`)
-    :param goal_directed: among a task's policies of equal local value, take the one that
-        reaches its goal soonest (at every level: leaf tasks and task-selection SMDPs);
-        ``False`` keeps the paper's first-best choice (see :mod:`sb3_csrl.planning`)
+    :param overrides: settings by name: a new settings object (without ``settings``) or
+        these values replaced in it
     """
 
-    def __init__(
-        self,
-        hierarchy: Hierarchy,
-        *,
-        m: int,
-        gamma: float,
-        r_max: float,
-        planning: str = "hierarchical",
-        tol: float = 1e-6,
-        task_selection: str = "simulation",
-        num_sim: int = 10,
-        num_steps: int = 1000,
-        smdp_refresh: int = 1000,
-        max_smdp_states: int = 500,
-        max_cache: int = 200_000,
-        stuck_patience: int | None = 300,
-        seed: int | None = None,
-        exploration: str = "rmax",
-        unknown_value: float = 0.0,
-        composite_planning: str = "smdp",
-        task_order: Any = None,
-        smdp_m: int | None = None,
-        parent_learning: bool | str | None = None,
-        parent_learning_kwargs: dict[str, Any] | None = None,
-        goal_directed: bool = True,
-    ) -> None:
-        check_choice("planning", planning, PLANNINGS)
-        if not isinstance(goal_directed, (bool, np.bool_)):
-            raise ValueError(f"goal_directed must be True or False, got {goal_directed!r}")
-        self.goal_directed = bool(goal_directed)
-        check_choice("task_selection", task_selection, TASK_SELECTIONS)
-        check_choice("exploration", exploration, EXPLORATIONS)
-        check_choice("composite_planning", composite_planning, COMPOSITE_PLANNING)
-        num_sim, num_steps, smdp_refresh, max_smdp_states, max_cache = (
-            check_positive_int(name, value)
-            for name, value in (
-                ("num_sim", num_sim), ("num_steps", num_steps), ("smdp_refresh", smdp_refresh),
-                ("max_smdp_states", max_smdp_states), ("max_cache", max_cache),
-            )
-        )
-        tol = check_positive_float("tol (the value-iteration tolerance)", tol)
-        unknown_value = check_finite("unknown_value", unknown_value)
-        smdp_m = m if smdp_m is None else check_positive_int("smdp_m", smdp_m)
-        stuck_patience = None if stuck_patience is None else check_positive_int("stuck_patience", stuck_patience)
-        self.exploration = exploration
-        self.unknown_value = unknown_value
+    #: The settings read as ``core.<name>`` (smdp.py and the hot path read them so).
+    SETTING_ATTRIBUTES = (
+        "planning", "task_selection", "gamma", "tol", "num_sim", "num_steps", "smdp_refresh", "max_smdp_states",
+        "max_cache", "stuck_patience", "exploration", "unknown_value", "composite_planning", "task_order", "goal_directed",
+    )
+
+    def __init__(self, hierarchy: Hierarchy, settings: CSRLSettings | None = None, *, seed: int | None = None, **overrides: Any) -> None:
+        if settings is None:
+            settings = CSRLSettings(**overrides)
+        elif overrides:
+            settings = dataclasses.replace(settings, **overrides)
+        if settings.r_max is None:
+            raise ValueError("r_max (the largest one-step reward, for R-MAX optimism) is unknown: CSRLCore needs r_max=...")
+        self.settings = settings
+        for name in self.SETTING_ATTRIBUTES:
+            setattr(self, name, getattr(settings, name))
+        task_selection, exploration, planning = settings.task_selection, settings.exploration, settings.planning
+        m, gamma, tol = settings.m, settings.gamma, settings.tol
+        self.smdp_m = m if settings.smdp_m is None else settings.smdp_m
         self.epsilon = 0.0  # set by the algorithm before every step under epsilon-greedy
-        self.composite_planning = composite_planning
-        self.task_order = task_order
-        self.smdp_m = smdp_m
         self.hierarchy = hierarchy
-        self.planning = planning
-        self.task_selection = task_selection
-        self.gamma = gamma
-        self.tol = tol
-        self.num_sim, self.num_steps = num_sim, num_steps
-        self.smdp_refresh, self.max_smdp_states, self.max_cache = smdp_refresh, max_smdp_states, max_cache
         self.learned_termination = hierarchy.goal is None
         self.rng = np.random.default_rng(seed)
         self.base_seed = 0 if seed is None else int(seed)
         self.steps = 0
-        self.parent_learning = ParentLearning.resolve(parent_learning, parent_learning_kwargs)
+        self.parent_learning = settings.resolved_parent_learning()
         self.model = FactoredModel(hierarchy, m, self.parent_learning)
         # the fictitious state's value: R-MAX optimism, or none under epsilon-greedy
-        self.v_max = optimistic_value(r_max, gamma) if exploration == "rmax" else float(unknown_value)
+        self.v_max = optimistic_value(settings.r_max, gamma) if exploration == "rmax" else float(settings.unknown_value)
         if planning == "global":
             names = ["root"]
-        elif composite_planning == "flat":
+        elif settings.composite_planning == "flat":
             names = list(hierarchy.root)
         else:
             names = [name for name in hierarchy.executable_tasks() if not hierarchy.is_composite(name)]
@@ -208,15 +148,9 @@ class CSRLCore:
             composites = [n for n in hierarchy.executable_tasks() if hierarchy.is_composite(n) and n not in self.nodes]
             for name in ["root", *composites]:
                 self.selections[name] = mode.selection(self, name)
-        self._settings = dict(
-            planning=planning, tol=tol, num_sim=num_sim, num_steps=num_steps, smdp_refresh=smdp_refresh,
-            max_smdp_states=max_smdp_states, max_cache=max_cache, composite_planning=composite_planning,
-            task_order=task_order, goal_directed=self.goal_directed,
-        )
         self._deployed: tuple[tuple[int, ...], CSRLCore] | None = None  # see deployed()
         self._loads = 0  # bumped by load_state_dict
         self.executions = [Execution()]  # one per environment: see reset_tasks(n_envs)
-        self.stuck_patience = stuck_patience
         self.threshold_raises = 0
 
     @property
@@ -443,9 +377,9 @@ class CSRLCore:
         if self._deployed is not None and self._deployed[0] == key:
             return self._deployed[1]
         twin = CSRLCore(
-            self.hierarchy, m=1, gamma=self.gamma, r_max=0.0, **self._settings,
-            task_selection=SELECTION_MODES[self.task_selection].deployed, stuck_patience=None, seed=self.base_seed,
-            exploration="epsilon_greedy", unknown_value=self.model.pessimistic_value(self.gamma), parent_learning=self.parent_learning,
+            self.hierarchy, self.settings, seed=self.base_seed, m=1, r_max=0.0, smdp_m=None,
+            task_selection=SELECTION_MODES[self.task_selection].deployed, stuck_patience=None,
+            exploration="epsilon_greedy", unknown_value=self.model.pessimistic_value(self.gamma),
         )
         twin.model.load_state_dict(self.model.state_dict())
         twin.model.publish_empirical()

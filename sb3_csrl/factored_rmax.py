@@ -31,6 +31,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from sb3_csrl.common import split_policy_env
 from sb3_csrl.csrl import CSRL
 from sb3_csrl.hierarchy import Hierarchy, HierarchyError
+from sb3_csrl.settings import CSRLSettings
 from sb3_csrl.wrappers import find_dbn
 
 
@@ -46,7 +47,9 @@ class FactoredRMAX(CSRL):
     :param task_selection: ``None`` plans over all features (flat Factored R-MAX); otherwise
         the hierarchy's tasks run and are selected as in :class:`CSRL` (``"simulation"``,
         ``"smdp_rmax"``, ``"random"``, ``"fixed_order"``, ``"input_sets"``)
-    :param kwargs: everything else as in :class:`CSRL` (``m``, ``gamma``, ``r_max``, ...)
+    :param kwargs: everything else as in :class:`CSRL` (``m``, ``gamma``, ``r_max``, ...): the
+        same settings (:class:`sb3_csrl.settings.CSRLSettings`), with ``planning`` and
+        ``exploration`` defaulting as above
     """
 
     default_exploration = "rmax"
@@ -114,7 +117,7 @@ class FactoredEpsilonGreedy(FactoredRMAX):
         self,
         policy: str | type[BasePolicy] | GymEnv = "TabularPolicy",
         env: GymEnv | str | None = None,
-        epsilon: float | Schedule = 0.1,
+        epsilon: float | Schedule = CSRLSettings.epsilon,
         **kwargs: Any,
     ) -> None:
         super().__init__(policy, env, epsilon=epsilon, **kwargs)

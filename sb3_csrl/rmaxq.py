@@ -65,9 +65,10 @@ carry theirs, with the relevant features of every task).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.linalg
@@ -79,11 +80,12 @@ from scipy.sparse.linalg import splu
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
 
-from sb3_csrl.common import TabularModelBased, check_positive_float, check_positive_int, resolve_r_max
+from sb3_csrl.common import TabularModelBased, resolve_r_max
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import HierarchyError
 from sb3_csrl.maxq import MaxQHierarchy
 from sb3_csrl.model import check_saved, optimistic_value
+from sb3_csrl.settings import RMAXQSettings
 from sb3_csrl.wrappers import find_maxq_hierarchy
 
 END = -1
@@ -902,11 +904,20 @@ class RMAXQ(TabularModelBased):
     :param verbose: 0 silent, 1 training figures, 2 debug
     :param seed: seed for the environment and :attr:`rng`
     :param device: accepted for SB3 compatibility; R-MAXQ runs on the CPU
+    :param learning_rate: accepted for SB3 and rl-zoo compatibility (rl-zoo passes one); a tabular model has none
     :param _init_setup_model: build the model at construction (SB3's ``load`` passes False)
+
+    The settings (``m``, ``gamma``, ``r_max``, ``state_abstraction``, ``tol``, ``max_sweeps``) are
+    one frozen :class:`sb3_csrl.settings.RMAXQSettings`, checked once, where each has its
+    default: ``model.settings``, each also read as ``model.<name>``, saved as JSON.
     """
 
-    format_version = 2  # saved as ``rmaxq_format_version``; 2: state abstraction (1: full states only)
+    # saved as ``rmaxq_format_version``; 2: state abstraction (1: full states only), 3: the settings
+    # as one JSON object (``rmaxq_settings``; formats 1-2 saved each under its own name, and load as before)
+    format_version = 3
     min_format_version = 1
+    settings_class: ClassVar[type[RMAXQSettings]] = RMAXQSettings
+    settings: RMAXQSettings
     log_prefix = "rmaxq"
     display_name = "R-MAXQ"
     display_article = "an"
@@ -915,13 +926,13 @@ class RMAXQ(TabularModelBased):
         self,
         policy: str | type[BasePolicy] | GymEnv = "TabularPolicy",
         env: GymEnv | str | None = None,
-        m: int = 5,
-        gamma: float = 0.99,
-        r_max: float | None = None,
+        m: int = RMAXQSettings.m,
+        gamma: float = RMAXQSettings.gamma,
+        r_max: float | None = RMAXQSettings.r_max,
         maxq_hierarchy: MaxQHierarchy | dict[str, Any] | None = None,
-        state_abstraction: bool = True,
-        tol: float = 1e-6,
-        max_sweeps: int = 100,
+        state_abstraction: bool = RMAXQSettings.state_abstraction,
+        tol: float = RMAXQSettings.tol,
+        max_sweeps: int = RMAXQSettings.max_sweeps,
         allow_callables: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -931,12 +942,9 @@ class RMAXQ(TabularModelBased):
         learning_rate: float = 0.0,
         _init_setup_model: bool = True,
     ) -> None:
-        check_positive_int("max_sweeps", max_sweeps, minimum=0)
-        super().__init__(policy, env, m, gamma, stats_window_size, tensorboard_log, verbose, seed, device, learning_rate)
+        settings = RMAXQSettings(m=m, gamma=gamma, r_max=r_max, tol=tol, max_sweeps=max_sweeps, state_abstraction=state_abstraction)
+        super().__init__(policy, env, settings, stats_window_size, tensorboard_log, verbose, seed, device, learning_rate)
         self._check_env_given(_init_setup_model)
-        self.tol = check_positive_float("tol (the value-iteration tolerance)", tol)
-        self.max_sweeps = int(max_sweeps)
-        self.state_abstraction = bool(state_abstraction)
         if isinstance(maxq_hierarchy, dict):
             maxq_hierarchy = MaxQHierarchy.from_dict(maxq_hierarchy, allow_callables=allow_callables)
         if maxq_hierarchy is not None and not isinstance(maxq_hierarchy, MaxQHierarchy):
@@ -953,7 +961,9 @@ class RMAXQ(TabularModelBased):
         if maxq_hierarchy is not None:
             self._check_spaces(maxq_hierarchy)
             self.maxq_spec = maxq_hierarchy.to_dict()
-        self.r_max = resolve_r_max(r_max, maxq_hierarchy, "RMAXQ", "MaxQHierarchy")
+        resolved = resolve_r_max(settings.r_max, maxq_hierarchy, "RMAXQ", "MaxQHierarchy")
+        if resolved != settings.r_max:
+            self.settings = dataclasses.replace(settings, r_max=resolved)
         if _init_setup_model:
             self._setup_model()
 
@@ -965,21 +975,16 @@ class RMAXQ(TabularModelBased):
 
     # -- SB3 hooks -----------------------------------------------------------------------------------
 
-    def _check_settings(self) -> None:
-        super()._check_settings()
-        self.tol = check_positive_float("tol (the value-iteration tolerance)", self.tol)
-        self.max_sweeps = check_positive_int("max_sweeps", self.max_sweeps, minimum=0)
-
     def _setup_model(self) -> None:
         self._check_settings()
         self.maxq_hierarchy = MaxQHierarchy.from_dict(self.maxq_spec, allow_callables=self._allow_callables)
         self._check_spaces(self.maxq_hierarchy)
         self.set_random_seed(self._env_seed())
-        if getattr(self, self._format_key(), self.format_version) < 2:
-            self.state_abstraction = False  # saved before state abstraction: its counts are over full states
+        if getattr(self, self._format_key(), self.format_version) < 2:  # saved before state abstraction: its counts are over full states
+            self.settings = dataclasses.replace(self.settings, state_abstraction=False)
+        s = self.settings
         self.core = RMAXQCore(
-            self.maxq_hierarchy, self.m, self.gamma, self.r_max, self.tol, self.max_sweeps, seed=self.seed,
-            state_abstraction=self.state_abstraction,
+            self.maxq_hierarchy, s.m, s.gamma, s.r_max, s.tol, s.max_sweeps, seed=self.seed, state_abstraction=s.state_abstraction,
         )
         self._restore_rng()
         self.policy = self.policy_class(self.observation_space, self.action_space, self.core)

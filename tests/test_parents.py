@@ -257,7 +257,7 @@ def test_a_loaded_model_with_parent_learning_continues_exactly_like_the_original
     original = CSRL(env_id, seed=4, parent_learning=True, parent_learning_kwargs={"error_rate": 0.1}).learn(1_500)
     original.save(tmp_path / "m.zip")
     loaded = CSRL.load(tmp_path / "m.zip")
-    assert loaded.parent_learning is True and loaded.parent_learning_kwargs == {"error_rate": 0.1}
+    assert loaded.parent_learning == "agreement" and loaded.parent_learning_kwargs == {"error_rate": 0.1}  # True is the method's name
     rewards = [continue_on_a_fresh_env(model, env_id, 1_500) for model in (original, loaded)]
     assert rewards[0] == rewards[1]
     assert_same_state(learned_state(loaded), learned_state(original))
