@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import io
 import json
+import math
+import operator
 import os
 import signal
 import stat
@@ -457,13 +459,18 @@ class TabularModelBased(BaseAlgorithm):
             f"before it, and can be saved or trained further: the next learn() resets the environment)"
         )
 
-    def _observed(self, observation: Any, what: str) -> list[int]:
-        """An observation as feature values, checked against the observation space before
-        anything is counted (an out-of-range value would be learned into a wrong row)."""
-        values = np.atleast_1d(observation).tolist()
-        cardinalities = self.core.hierarchy.features.values()
-        if len(values) == len(cardinalities) and all(type(v) is int and 0 <= v < n for v, n in zip(values, cardinalities)):
-            return values  # the common case, checked without numpy
+    def _observed(self, observation: Any, what: str, cardinalities: tuple[int, ...]) -> list[int]:
+        """An observation as feature values, checked against the observation space (the
+        features' ``cardinalities``) before anything is counted (an out-of-range value would be
+        learned into a wrong row)."""
+        if type(observation) is np.ndarray and observation.ndim == 1 and observation.dtype.kind in "iu":
+            values = observation.tolist()  # the common case (a VecEnv's row of whole numbers), checked without numpy
+            if len(values) == len(cardinalities) and min(values, default=0) >= 0 and all(map(operator.lt, values, cardinalities)):
+                return values
+        else:
+            values = np.atleast_1d(observation).tolist()
+            if len(values) == len(cardinalities) and all(type(v) is int and 0 <= v < n for v, n in zip(values, cardinalities)):
+                return values
         try:
             rows, _ = feature_rows(observation, self.core.hierarchy, self.observation_space, what)
         except ValueError as e:
@@ -474,7 +481,7 @@ class TabularModelBased(BaseAlgorithm):
         """A reward, checked: not finite is an error; above ``r_max`` a warning (once), since
         R-MAX's optimism then no longer bounds the values."""
         value = float(reward)
-        if not np.isfinite(value):
+        if not math.isfinite(value):
             raise self._step_failed(f"the environment returned reward {value}, which is not finite")
         r_max = self._optimistic_r_max()
         if r_max is not None and value > r_max + 1e-9 * max(1.0, abs(r_max)) and not self._warned_r_max:
@@ -527,6 +534,7 @@ class TabularModelBased(BaseAlgorithm):
         envs = range(n_envs)
         what = [self._what("the observation", i, n_envs) for i in envs]  # how an error names each env's observations
         what_next = [self._what("the next observation", i, n_envs) for i in envs]
+        cardinalities = tuple(core.hierarchy.features.values())  # what _observed checks each observation against
         obs = self._last_obs
         checked_next: list[Any] = [None] * n_envs  # the last step's next states, where no episode ended
         last_dump = self._episode_num
@@ -534,13 +542,15 @@ class TabularModelBased(BaseAlgorithm):
             while self.num_timesteps < total_timesteps:
                 # one VecEnv step: every env acts on the same model, then the n_envs transitions
                 # are checked and counted in env index order (the next act_all re-plans once)
-                states = [self._observed(obs[i], what[i]) if checked_next[i] is None else checked_next[i] for i in envs]
+                states = [self._observed(obs[i], what[i], cardinalities) if checked_next[i] is None else checked_next[i] for i in envs]
                 self._before_step()
                 before = core.acting_state()
                 try:  # from "actions chosen" to "transitions checked": a failure records nothing
                     actions = core.act_all(states)
                     new_obs, rewards, dones, infos = env.step(np.array(actions))
-                    next_states = [self._observed(infos[i]["terminal_observation"] if dones[i] else new_obs[i], what_next[i]) for i in envs]
+                    next_states = [
+                        self._observed(infos[i]["terminal_observation"] if dones[i] else new_obs[i], what_next[i], cardinalities) for i in envs
+                    ]
                     checked = [self._observed_reward(rewards[i]) for i in envs]
                 except ObservationError as e:
                     self._abandon_step(before)

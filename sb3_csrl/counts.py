@@ -225,7 +225,7 @@ class CountStore:
     def __init__(self, row_fields: dict[str, Any], slot_fields: dict[str, Any]) -> None:
         self.row_fields = {"total": np.int64, "known": np.bool_, **row_fields}
         self.slot_fields = dict(slot_fields)
-        self.n_rows = 1  # row 0: the sentinel
+        self.used = np.ones(1, dtype=np.int64)  # rows in use (row 0: the sentinel); an array, so the step kernel can allocate
         for name, dtype in self.row_fields.items():
             setattr(self, name, np.zeros(16, dtype=dtype))
         for name, dtype in self.slot_fields.items():
@@ -257,18 +257,31 @@ class CountStore:
         self._index_used = start + domain
         return t, start
 
+    @property
+    def n_rows(self) -> int:
+        """Rows allocated, the sentinel included."""
+        return int(self.used[0])
+
     def new_row(self) -> int:
         """Allocate a row (all zeros), growing the arrays by doubling."""
-        row = self.n_rows
-        self.n_rows += 1
-        if row >= len(self.total):
+        self.reserve(1)
+        row = int(self.used[0])
+        self.used[0] = row + 1
+        return row
+
+    def reserve(self, rows: int) -> None:
+        """Room for ``rows`` more rows (the arrays double until they fit)."""
+        needed = int(self.used[0]) + rows
+        if needed > len(self.total):
+            size = len(self.total)
+            while size < needed:
+                size *= 2
             for name in (*self.row_fields, *self.slot_fields):
                 array = getattr(self, name)
-                grown = np.zeros((2 * array.shape[0],) + array.shape[1:], dtype=array.dtype)
+                grown = np.zeros((size,) + array.shape[1:], dtype=array.dtype)
                 grown[: array.shape[0]] = array
                 setattr(self, name, grown)
             self.generation += 1
-        return row
 
     def widen(self, width: int) -> None:
         """Give every row at least ``width`` slots (a table's row saw one more value)."""
@@ -307,6 +320,7 @@ class _Rows:
         self.row_of: dict[int, int] = {}
         self._rows: list[int] = []
         self._rows_array = np.empty(0, dtype=np.int64)
+        self._keys_array = np.empty(0, dtype=np.int64)
         self.sorted_keys = np.empty(0, dtype=np.int64)
         self.sorted_rows = np.empty(0, dtype=np.int64)
         self.store.n_known[self.t] = 0
@@ -346,7 +360,9 @@ class _Rows:
 
     def keys(self) -> np.ndarray:
         """The parent values seen, in the order of :meth:`rows`."""
-        return np.fromiter(self.row_of, dtype=np.int64, count=len(self.row_of))
+        if len(self._keys_array) != len(self.row_of):
+            self._keys_array = np.fromiter(self.row_of, dtype=np.int64, count=len(self.row_of))
+        return self._keys_array
 
     def _row(self, key: int) -> int:
         row = self.row_of.get(key)
@@ -362,6 +378,12 @@ class _Rows:
             self.sorted_keys = np.insert(self.sorted_keys, pos, key)
             self.sorted_rows = np.insert(self.sorted_rows, pos, row)
         return row
+
+    def record_row(self, key: int, row: int) -> None:
+        """Record the row that :func:`count_step` gave a parent value seen for the first time
+        (it wrote the dense index)."""
+        self.row_of[key] = row
+        self._rows.append(row)
 
     def lookup(self, keys: np.ndarray) -> np.ndarray:
         """Row of every parent value, 0 (the sentinel) where it was never seen."""
@@ -588,40 +610,65 @@ def _has_slot(values, counts, row, value):
     return slot >= 0 or used < counts.shape[1]
 
 
+NEEDS_ROOM, NEEDS_SLOT, NEEDS_REWARD_SLOT = -1, -2, -3
+"""What :func:`count_step` returns when it counted nothing: a store must first grow (rows for
+the parent values the step sees first), or a transition (reward) row must get one more slot
+(a value, an outcome, it never saw)."""
+
+
 @njit(cache=True)
 def count_step(
-    action, state, next_state, reward, terminated, m, delta, learned_termination, any_raised, events,
+    action, state, next_state, reward, terminated, m, delta, learned_termination, any_raised, events, new_rows,
     # the step's plan: per (action, component) the factor's table and the parent digits, per component the value digits
     table_of, parent_feat, parent_stride, parent_n, value_feat, value_stride, value_n, raised,
     # the transition store
-    index_start, index, total, values, counts, probs, known, n_known, width, scratch,
+    index_start, index, used, total, values, counts, probs, known, n_known, width, scratch,
     # the reward store (table ``action``: each action's reward table)
-    r_feat, r_stride, r_n, r_index_start, r_raised, r_index, r_total, r_known, r_n_known, r_width,
+    r_feat, r_stride, r_n, r_index_start, r_raised, r_index, r_used, r_total, r_known, r_n_known, r_width,
     reward_sum, reward_scale, done_sum, mean_reward, done_prob, outcomes, outcome_n, outcome_done, outcome_prob, outcome_published,
 ):
     """Count one real transition in every factor of ``action`` and in its reward (Algorithm 1,
     lines 25-28), as :meth:`TransitionCounts.add` and :meth:`RewardCounts.add` would one by one.
 
+    A parent value seen for the first time gets the store's next row, written to ``new_rows``
+    as ``(component, parent value, row)`` (component -1: the reward), for the tables to record.
     Writes one event ``(component, parent value, flags)`` per row whose published model changed
-    (``component`` -1: the reward) into ``events`` and returns their number. Returns -1, having
-    counted nothing, when a row was never seen or has no free slot for the value: the caller
-    then counts the step table by table (which allocates what is missing)."""
+    into ``events`` and returns ``(events, new rows)``. Counts nothing and returns
+    ``(NEEDS_ROOM, 0)`` when a store has no room for the new rows, ``(NEEDS_SLOT, 0)``
+    (``NEEDS_REWARD_SLOT``) when a row has no free slot for the value: the caller grows the
+    store and calls again."""
     K = table_of.shape[1]
     r_parent = _parent_value(state, r_feat[action], r_stride[action], r_n[action])
     r_outcome = _parent_value(next_state, r_feat[action], r_stride[action], r_n[action])
     r_row = r_index[r_index_start[action] + r_parent]
-    if r_row == 0 or not _has_slot(outcomes, outcome_n, r_row, r_outcome):
-        return -1
+    if r_row == 0 and r_used[0] >= r_total.shape[0]:
+        return NEEDS_ROOM, 0
+    if r_row != 0 and not _has_slot(outcomes, outcome_n, r_row, r_outcome):
+        return NEEDS_REWARD_SLOT, 0
+    fresh = 0
     for k in range(K):  # check first: a step is counted whole or not at all
         t = table_of[action, k]
         row = index[index_start[t] + _parent_value(state, parent_feat[action, k], parent_stride[action, k], parent_n[action, k])]
-        if row == 0 or not _has_slot(values, counts, row, _parent_value(next_state, value_feat[k], value_stride[k], value_n[k])):
-            return -1
+        if row == 0:
+            fresh += 1
+        elif not _has_slot(values, counts, row, _parent_value(next_state, value_feat[k], value_stride[k], value_n[k])):
+            return NEEDS_SLOT, 0
+    if used[0] + fresh > total.shape[0]:
+        return NEEDS_ROOM, 0
     n_events = 0
+    n_new = 0
     for k in range(K):
         t = table_of[action, k]
         parent = _parent_value(state, parent_feat[action, k], parent_stride[action, k], parent_n[action, k])
         row = index[index_start[t] + parent]
+        if row == 0:  # first sight of this parent value: the next row
+            row = used[0]
+            used[0] += 1
+            index[index_start[t] + parent] = row
+            new_rows[n_new, 0] = k
+            new_rows[n_new, 1] = parent
+            new_rows[n_new, 2] = row
+            n_new += 1
         value = _parent_value(next_state, value_feat[k], value_stride[k], value_n[k])
         flags = count_transition(t, row, value, m, delta, total, values, counts, probs, known, n_known, width, scratch)
         if any_raised:
@@ -633,6 +680,14 @@ def count_step(
             events[n_events, 1] = parent
             events[n_events, 2] = flags
             n_events += 1
+    if r_row == 0:
+        r_row = r_used[0]
+        r_used[0] += 1
+        r_index[r_index_start[action] + r_parent] = r_row
+        new_rows[n_new, 0] = -1
+        new_rows[n_new, 1] = r_parent
+        new_rows[n_new, 2] = r_row
+        n_new += 1
     flags = count_reward(
         action, r_row, reward, terminated, r_outcome, m, delta, learned_termination, r_total, r_known, r_n_known, r_width,
         reward_sum, reward_scale, done_sum, mean_reward, done_prob, outcomes, outcome_n, outcome_done, outcome_prob, outcome_published,
@@ -646,4 +701,4 @@ def count_step(
         events[n_events, 1] = r_parent
         events[n_events, 2] = flags
         n_events += 1
-    return n_events
+    return n_events, n_new

@@ -24,6 +24,7 @@ landing value not yet seen from ``u`` takes the row's marginal probability of en
 from __future__ import annotations
 
 import copy
+import operator
 import time
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -33,7 +34,7 @@ from numba import njit
 
 from sb3_csrl import planning
 from sb3_csrl.counts import (  # noqa: F401  (DENSE_INDEX_LIMIT and check_saved: read through this module too)
-    CHANGED, DENSE_INDEX_LIMIT, RAISED, STRUCTURAL, CountStore, RewardCounts, TransitionCounts, check_saved, count_step,
+    CHANGED, DENSE_INDEX_LIMIT, NEEDS_ROOM, NEEDS_SLOT, RAISED, STRUCTURAL, CountStore, RewardCounts, TransitionCounts, check_saved, count_step,
 )
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, condition_mask, mixed_radix
@@ -225,8 +226,10 @@ class FactoredModel:
         self.version = 0  # bumped whenever a known row changed
         self.structure_version = 0  # bumped when a row became known
         self.reweights = 0  # bumped when a known row's published distribution moved
+        self.changes = dict.fromkeys(self.transitions, 0)  # per factor: bumped when a row of it in use changed
         self._step_plan = self._compiled_plan()
-        self._events = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)
+        self._events = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)  # count_step's: (component, parent, flags)
+        self._new_rows = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)  # and (component, parent, row)
         self._raised_for: tuple[int, ...] = ()  # the node thresholds the raised arrays were built for
         self._arguments_for: tuple[Any, ...] = ()  # what count_step's bundled arguments were built for
 
@@ -276,16 +279,26 @@ class FactoredModel:
         return self._raised
 
     def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool) -> None:
-        """Count one real transition (Algorithm 1, lines 25-28): one compiled call where every
-        row it updates was seen before (:func:`count_step`), else table by table."""
+        """Count one real transition (Algorithm 1, lines 25-28): one compiled call a step
+        (:func:`count_step`), else, with parent learning or a table without a dense index,
+        table by table."""
         if self._step_plan is None:
             self._observe_tables(state, action, reward, next_state, terminated)
             return
         step = (action, np.asarray(state, dtype=np.int64), np.asarray(next_state, dtype=np.int64), float(reward), bool(terminated))
-        n = count_step(*step, *self._step_arguments())
-        if n < 0:  # a row never seen, or one more value than its slots: allocate, count again
-            self._allocate(state, action, next_state)
-            n = count_step(*step, *self._step_arguments())
+        while True:
+            n, n_new = count_step(*step, *self._step_arguments())
+            if n >= 0:
+                break
+            if n == NEEDS_ROOM:  # the step sees more new parent values than the stores have rows
+                self.transition_store.reserve(len(self._plan[action]))
+                self.reward_store.reserve(1)
+            else:  # a row saw one more value (outcome) than its slots
+                store = self.transition_store if n == NEEDS_SLOT else self.reward_store
+                store.widen(store.slots + 1)
+        if n_new:
+            for k, parent, row in self._new_rows[:n_new].tolist():
+                (self.transitions[self._plan[action][k].key] if k >= 0 else self.rewards[action]).record_row(parent, row)
         if n:
             for k, parent, flags in self._events[:n].tolist():
                 self._changed(self._plan[action][k].key if k >= 0 else None, action, parent, flags)
@@ -300,36 +313,14 @@ class FactoredModel:
             raised, r_raised = self._raised_arrays() if any_raised else _NO_RAISED
             plan = self._step_plan
             self._arguments = (
-                self.m, TransitionCounts.replan_delta, self.learned_termination, any_raised, self._events,
-                *plan[:7], raised, plan[7], ts.index, ts.total, ts.values, ts.counts, ts.probs, ts.known, ts.n_known, ts.width, ts.scratch,
-                *plan[8:12], r_raised, rs.index, rs.total, rs.known, rs.n_known, rs.width,
+                self.m, TransitionCounts.replan_delta, self.learned_termination, any_raised, self._events, self._new_rows,
+                *plan[:7], raised, plan[7], ts.index, ts.used, ts.total, ts.values, ts.counts, ts.probs, ts.known, ts.n_known, ts.width,
+                ts.scratch, *plan[8:12], r_raised, rs.index, rs.used, rs.total, rs.known, rs.n_known, rs.width,
                 rs.reward_sum, rs.reward_scale, rs.done_sum, rs.mean_reward, rs.done_prob, rs.outcomes, rs.outcome_n, rs.outcome_done,
                 rs.outcome_prob, rs.outcome_published,
             )
             self._arguments_for = stamp
         return self._arguments
-
-    def _allocate(self, state: Sequence[int], action: int, next_state: Sequence[int]) -> None:
-        """Give every row the step counts (:func:`count_step`) a row, and a free slot for its value."""
-        ts, rs = self.transition_store, self.reward_store
-        for key, parent_digits, value_digits in self._plan[action]:
-            parent = 0
-            for f, stride in parent_digits:
-                parent += state[f] * stride
-            row = self.transitions[key]._row(parent)
-            if ts.counts[row, -1]:  # every slot used: is the value among them?
-                value = 0
-                for f, stride in value_digits:
-                    value += next_state[f] * stride
-                if value not in ts.values[row].tolist():
-                    ts.widen(ts.slots + 1)
-        parent = outcome = 0
-        for f, stride in self._reward_plan[action]:
-            parent += state[f] * stride
-            outcome += next_state[f] * stride
-        row = self.rewards[action]._row(parent)
-        if rs.outcome_n[row, -1] and outcome not in rs.outcomes[row].tolist():
-            rs.widen(rs.slots + 1)
 
     def _changed(self, key: tuple[int, int] | None, action: int, parent: int, flags: int) -> None:
         """A row's published model changed (or it reached a node's raised threshold): the
@@ -343,6 +334,7 @@ class FactoredModel:
             for node in self.subscribers:
                 node.reward_changed(action, parent)
         else:
+            self.changes[key] += 1
             for node in self._readers.get(key, ()):
                 node.factor_changed(key, parent)
 
@@ -393,6 +385,7 @@ class FactoredModel:
     def _use_subset(self, key: tuple[int, int], learner: FactorParents) -> None:
         """Planning reads another parent subset for ``key``: every row reading it is re-assembled."""
         self.sources[key] = self._source(key)
+        self.changes[key] += 1
         self.version += 1
         self.structure_version += 1
         self.sources_version += 1
@@ -460,6 +453,7 @@ class FactoredModel:
         for table in [*self.transitions.values(), *self.rewards, *(t.counts for p in self.parents.values() for t in p.tests)]:
             table.republish()
         self.version += 1
+        self.changes = {key: n + 1 for key, n in self.changes.items()}
 
     def pessimistic_value(self, gamma: float) -> float:
         """What a pair never seen is worth to the deployment policy: ``min(0, r) / (1 - gamma)``
@@ -491,6 +485,7 @@ class FactoredModel:
             learner.load_state_dict({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
         self.sources = {key: self._source(key) for key in self.transitions}
         self.sources_version += 1
+        self.changes = {key: n + 1 for key, n in self.changes.items()}
 
 
 class NodeModel:
@@ -532,6 +527,11 @@ class NodeModel:
             )
         self.strides = mixed_radix(nvec, self.features)
         self._stride_of = dict(zip(self.features, self.strides.tolist()))
+        self._stride_list = self.strides.tolist()
+        # the node's features of a full vector, as a tuple (what state_index weighs by the strides)
+        self._node_digits = operator.itemgetter(*self.features) if len(self.features) > 1 else (
+            (lambda state, f=self.features[0]: (state[f],)) if self.features else (lambda state: ())
+        )
         digits = self._digits(np.arange(self.n_states, dtype=np.int64))  # feature -> values column
         self.components = h.node_components(name)
         shared: dict[tuple[int, ...], np.ndarray] = {}  # one array per parent set: MiniGrid's are all alike
@@ -645,10 +645,7 @@ class NodeModel:
 
     def state_index(self, state: Sequence[int]) -> int:
         """Index of a full feature vector in this node's state space."""
-        idx = 0
-        for f, st in self._stride_of.items():
-            idx += int(state[f]) * st
-        return idx
+        return int(sum(map(operator.mul, self._node_digits(state), self._stride_list)))
 
     def state_indices(self, states: np.ndarray) -> np.ndarray:
         """Vectorized :meth:`state_index` for feature vectors [N, n_features]."""
@@ -676,22 +673,25 @@ class NodeModel:
 
     def _rows_reading(self, use: tuple[Any, int], source: Any, index: np.ndarray, parent: int) -> np.ndarray:
         """The node states (ascending) whose parent value, ``index`` as ``source`` projects it, is
-        ``parent``: an inverted index sorted once per source, so marking costs the rows marked,
-        not a scan of every state (MiniGrid's nodes have millions)."""
+        ``parent``: an inverted index built once per source (the states sorted by their value,
+        and where each value's run starts), so marking costs the rows marked, not a scan of
+        every state (MiniGrid's nodes have millions)."""
         entry = self._inverse.get(use)
         if entry is None or entry[0] is not source:
             values = index if source is None else source.project(index)
             known = self._sorted.get(id(values))
             if known is not None and known[0] is values:
-                order, ordered = known[1], known[2]
+                order, starts = known[1], known[2]
             else:
                 order = np.argsort(values, kind="stable")
-                ordered = values[order]
+                starts = np.searchsorted(values[order], np.arange(int(values.max(initial=-1)) + 2))
                 if values is index:  # a projection is a new array each time: only the index itself is shared
-                    self._sorted[id(index)] = (index, order, ordered)
-            entry = self._inverse[use] = (source, order, ordered)
-        lo, hi = entry[2].searchsorted((parent, parent + 1))  # integer values: == parent is [parent, parent + 1)
-        return entry[1][lo:hi]
+                    self._sorted[id(index)] = (index, order, starts)
+            entry = self._inverse[use] = (source, order, starts)
+        starts = entry[2]
+        if parent + 1 >= len(starts):
+            return entry[1][:0]  # no state of the node has that value
+        return entry[1][starts[parent] : starts[parent + 1]]
 
     def _mark(self, j: int, states: np.ndarray) -> None:
         if len(states):

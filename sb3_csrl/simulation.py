@@ -136,6 +136,8 @@ class PackedRootModel:
         self.nvec = nvec
         self.version = -1
         self._static_version = -1
+        self._static = np.ones(len(self.keys), dtype=bool)
+        self._static_for: list[tuple[int, int] | None] = [None] * len(self.keys)  # per factor: what it was checked at
         self._sources_version = -1
         self.refresh()
 
@@ -188,9 +190,14 @@ class PackedRootModel:
             return self._static
         h = self.model.hierarchy
         nvec = self.nvec
-        static = np.ones(len(self.keys), dtype=bool)
+        static = self._static.copy()  # a new array when anything changed: an earlier answer stays as it was
         for fi, key in enumerate(self.keys):
             table = self.model.sources[key].table
+            stamp = (self.model.changes[key], id(table))  # a factor is checked again only after a row of it changed
+            if self._static_for[fi] == stamp:
+                continue
+            self._static_for[fi] = stamp
+            static[fi] = True
             n = len(table)
             if table.n_known == 0:
                 continue
