@@ -5,9 +5,10 @@ new task is selected; the selected task's model is (re)solved and its greedy pol
 
 The running tasks form a stack from a root child down to a leaf task (a task without
 child tasks, planned by its :class:`NodeModel`). A parent (the root or a composite task)
-selects its next child as its task-selection mode says (:data:`sb3_csrl.smdp.SELECTION_MODES`:
-the task-selection SMDP of Algorithms 2 and 3, SMDP-RMAX, uniformly at random, a fixed
-order, or the one child whose input set holds).
+selects its next child as its task-selection mode's :class:`sb3_csrl.smdp.Selector` says
+(:data:`sb3_csrl.smdp.SELECTION_MODES`: the task-selection SMDP of Algorithms 2 and 3,
+SMDP-RMAX, uniformly at random, a fixed order, or the one child whose input set holds),
+chosen once when the core is built.
 
 With several environments (a VecEnv of ``n_envs``), each has its own :class:`Execution`
 (running tasks, their returns so far, the stuck watch of its leaf) and all share one model:
@@ -199,15 +200,15 @@ class CSRLCore:
             for name in names
         }
         self.selections: dict[str, Any] = {}
-        mode = SELECTION_MODES[task_selection]
-        self.draws = exploration == "epsilon_greedy" or mode.draws  # acting draws from rng
+        self.selector = SELECTION_MODES[task_selection]  # the mode, chosen once
+        self.draws = exploration == "epsilon_greedy" or self.selector.draws  # acting draws from rng
         if planning == "hierarchical":
-            if mode.needs_leaf_roots and any(hierarchy.is_composite(n) for n in hierarchy.root):
+            if self.selector.needs_leaf_roots and any(hierarchy.is_composite(n) for n in hierarchy.root):
                 raise ValueError(f"task_selection={task_selection!r} needs leaf tasks at the root; composite tasks need 'simulation'")
             self.packed = PackedRootModel(self.model)
             composites = [n for n in hierarchy.executable_tasks() if hierarchy.is_composite(n) and n not in self.nodes]
             for name in ["root", *composites]:
-                self.selections[name] = mode.selection(self, name)
+                self.selections[name] = self.selector.selection(self, name, self.selector)
         self._settings = dict(
             planning=planning, tol=tol, num_sim=num_sim, num_steps=num_steps, smdp_refresh=smdp_refresh,
             max_smdp_states=max_smdp_states, max_cache=max_cache, composite_planning=composite_planning,
@@ -325,9 +326,9 @@ class CSRLCore:
         discounted return, duration, end) for the parent that selected it."""
         child = ex.stack.pop()
         run = ex.runs.pop()
-        if self.task_selection == "smdp_rmax" and run.duration > 0:
+        if run.duration > 0:
             parent = ex.stack[-1] if ex.stack else "root"
-            self.selections[parent].record(run.start, child, run.ret, run.duration, tuple(int(v) for v in state), ended)
+            self.selector.task_ended(self.selections[parent], run.start, child, run.ret, run.duration, state, ended)
 
     def _watch_progress(self, ex: Execution, leaf: str, node: NodeModel, state: Sequence[int]) -> None:
         """Raise a leaf's threshold when it runs ``stuck_patience`` of its env's steps without
@@ -435,7 +436,7 @@ class CSRLCore:
         ``m`` samples included) and a pair never seen leads to an absorbing state worth
         :meth:`FactoredModel.pessimistic_value` (0 unless rewards below 0 were seen), so
         that nothing depends on ``r_max``. Its greedy policy is the deployment policy; tasks
-        are selected by each mode's ``deployed`` mode (:data:`sb3_csrl.smdp.SELECTION_MODES`: by
+        are selected by each mode's ``deployed`` mode (:attr:`sb3_csrl.smdp.Selector.deployed`: by
         simulation on the learned model whatever explored, except the orders a user gives,
         ``fixed_order`` and ``input_sets``). Built on first use and kept until
         the learner observes again; the learner is not changed."""
@@ -444,7 +445,7 @@ class CSRLCore:
             return self._deployed[1]
         twin = CSRLCore(
             self.hierarchy, m=1, gamma=self.gamma, r_max=0.0, **self._settings,
-            task_selection=SELECTION_MODES[self.task_selection].deployed, stuck_patience=None, seed=self.base_seed,
+            task_selection=self.selector.deployed, stuck_patience=None, seed=self.base_seed,
             exploration="epsilon_greedy", unknown_value=self.model.pessimistic_value(self.gamma), parent_learning=self.parent_learning,
         )
         twin.model.load_state_dict(self.model.state_dict())

@@ -612,6 +612,14 @@ class FactoredModel:
         self.sources = {key: self._source(key) for key in self.transitions}
         self.sources_version += 1
 
+    @property
+    def epoch(self) -> tuple[int, int, int, int]:
+        """What simulated outcomes of this model depend on: the one stamp task selection's cache
+        checks (:class:`sb3_csrl.smdp.OutcomeCache` says what each change drops). Counts of
+        rows that became known, of known rows re-weighted, of parent-subset switches, and the
+        nodes' thresholds summed (one more per raise)."""
+        return (self.structure_version, self.reweights, self.sources_version, sum(node.m_local for node in self.subscribers))
+
 
 class NodeModel:
     """The learned model of one node over its features, and its value function.

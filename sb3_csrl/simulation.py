@@ -189,7 +189,7 @@ class PackedRootModel:
 
         A rollout leaves such a component unchanged (an unknown row keeps the value too), so
         a task whose actions only have static factors outside its features has outcomes
-        that depend on its own features alone (see :meth:`TaskSelection.outcome`).
+        that depend on its own features alone (see :meth:`sb3_csrl.smdp.SimulatedOutcomes.projection`).
         """
         if self._static_version == self.model.version:
             return self._static

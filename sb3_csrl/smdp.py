@@ -9,11 +9,12 @@ children, so the construction is recursive (Multi-CSRL: a CSRL instance is one a
 its parent). A failed simulation makes the pair fictitious (``R = R_max``, ``P(s|s) = 1``:
 worth ``v_max``), so the agent goes and executes that task to explore it.
 
-Outcomes are cached per (state, child), or per value of the child's own features when its
-rollouts cannot change any other feature (:meth:`TaskSelection.projection`): failed ones are
-redone when a pair becomes known, all of them every ``smdp_refresh`` real steps (stochastic
-counts re-weight known distributions at every step); the cache is bounded by ``max_cache``
-entries. A complete solved SMDP is reused while no cached outcome was dropped.
+Algorithm 2 is two pure steps here: :func:`construct_smdp` (the box, breadth-first, with an
+expansion :class:`Budget`) and :func:`solve_smdp` (its value iteration). :class:`TaskSelection`
+feeds them the outcomes of one :class:`OutcomeCache` (its rules are stated there), checked
+against the model's epoch (:attr:`FactoredModel.epoch`); a query (``predict``) reads that
+cache through a :class:`QueryOverlay` and never writes it. How a parent picks its child is
+one :class:`Selector` per mode (:data:`SELECTION_MODES`), chosen once by the core.
 
 :class:`ExecutedTaskSelection` is the SMDP-RMAX baseline: the same SMDP, its parameters
 learned from real executions of the children instead of simulated.
@@ -22,8 +23,8 @@ learned from real executions of the children instead of simulated.
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass, field
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -34,13 +35,19 @@ from sb3_csrl.model import FactoredModel, NodeModel, check_saved
 from sb3_csrl.planning import goal_slacks
 from sb3_csrl.simulation import PackedRootModel, TaskOutcome, simulate_task
 
+State = tuple[int, ...]
+Key = tuple[State, int]  # ((projected) state, child index): what an outcome is cached under
+
 _NO_WEIGHTS = np.zeros(0)
 _UNKNOWN = TaskOutcome(success=False)
+_UNSET = object()  # a projection not computed yet
+
+ALL, FAILED = "all", "failed"  # what a cache check drops (see OutcomeCache)
 
 
 class Learner(Protocol):
     """What task selection reads of the learner it serves (:class:`sb3_csrl.execution.CSRLCore`):
-    its model and settings, never written here except through its own caches."""
+    its model and settings, never written here."""
 
     hierarchy: Hierarchy
     model: FactoredModel
@@ -52,7 +59,6 @@ class Learner(Protocol):
     v_max: float
     tol: float
     steps: int
-    threshold_raises: int
     num_sim: int
     num_steps: int
     smdp_refresh: int
@@ -60,12 +66,13 @@ class Learner(Protocol):
     max_cache: int
     base_seed: int
     learned_termination: bool
-    task_selection: str
     task_order: Any
     smdp_m: int
     goal_directed: bool
     reach_unknown: float
 
+
+# -- Algorithm 2, ConstructSMDP, as a pure function ---------------------------------------------
 
 VISIT_FACTOR = 200
 """A construction visits at most this many times ``max_smdp_states`` states (simulated or
@@ -73,13 +80,39 @@ cached): enough for the full SMDP where outcomes are cached per projected state 
 gives the sizes met on the benchmarks)."""
 
 
+class Budget(NamedTuple):
+    """ConstructSMDP's expansion limits (the box has none: it expands every reachable state).
+    States beyond them are left unexpanded: the SMDP's frontier."""
+
+    new_states: int  # states expanded with new simulations at most (``max_smdp_states``)
+    visits: int  # states indexed at most (``VISIT_FACTOR * max_smdp_states``)
+
+
+class Row(NamedTuple):
+    """One (s, i) pair's SMDP parameters (Algorithm 2, lines 6-12)."""
+
+    success: bool  # succ of SimulateTask(s, i)
+    reward: float  # R(s, i): the mean discounted return (``v_max`` where the simulation failed)
+    targets: list[State]  # P(.|s, i): the non-final terminating states ...
+    weights: np.ndarray  # ... each weighted E[gamma^tau] (the durations folded in)
+    new: bool  # a new simulation ran for it (what the budget counts)
+
+
+OutcomeFn = Callable[[State, int, bool], "Row | None"]
+"""``outcome_fn(s, i, simulate)``: SimulateTask(s, i) as a :class:`Row`; with ``simulate``
+False, ``None`` where that would need a new simulation."""
+
+ApplicableFn = Callable[[list[State]], "list[tuple[np.ndarray, bool]]"]
+"""``applicable_fn(states)``: per state, (mask of the children that can start, the parent's goal holds)."""
+
+
 class SMDP:
     """A constructed task-selection SMDP: states (``index``), one row per (state, child)
     with its mean return, sparse edges (row -> next state, weight ``E[gamma^tau]``), and
     the frontier (states left unexpanded). Rows are grouped by state, in state order."""
 
-    def __init__(self, start: tuple[int, ...]) -> None:
-        self.index: dict[tuple[int, ...], int] = {start: 0}
+    def __init__(self, start: State) -> None:
+        self.index: dict[State, int] = {start: 0}
         self.row_state: list[int] = []
         self.row_child: list[int] = []
         self.row_failed: list[bool] = []
@@ -88,154 +121,505 @@ class SMDP:
         self.edge_target: list[int] = []
         self.edge_weight: list[float] = []
         self.frontier: list[int] = []
-        self.q = np.zeros(0)  # per row, set by TaskSelection.solve
-        self.top = np.zeros(0, dtype=bool)  # per row: a greedy choice of its state (set by solve)
+
+    def ends(self) -> np.ndarray:
+        """Mask over states: the SMDP ends there (no applicable child, or the parent's goal)."""
+        ends = np.ones(len(self.index), dtype=bool)
+        ends[self.frontier] = False
+        ends[np.asarray(self.row_state, dtype=np.int64)] = False
+        return ends
+
+
+def construct_smdp(start: State, outcome_fn: OutcomeFn, applicable_fn: ApplicableFn, budget: Budget) -> SMDP:
+    """Algorithm 2, breadth-first over the states the children's outcomes reach from ``start``.
+
+    A state whose outcomes ``outcome_fn`` has without simulating costs nothing new (the
+    caller's cache persists across calls: "if s is new"). Once ``budget.new_states`` new
+    simulations ran, a state that would need another is left unexpanded, as is every state
+    beyond ``budget.visits``: the frontier, valued by :func:`solve_smdp`'s start values.
+    """
+    smdp = SMDP(start)
+    index = smdp.index  # the states met so far: line 4's "s is new" is membership, tested on enqueue
+    simulated = 0  # new simulations so far, against the budget
+    layer = [start]  # line 1: state_queue.enqueue(current_state)
+    while layer:  # line 2: while state_queue not empty (one breadth-first layer at a time)
+        next_layer: list[State] = []
+        for s, (applicable, finished) in zip(layer, applicable_fn(layer)):  # line 3: s = state_queue.dequeue
+            if finished or not applicable.any():
+                continue  # the SMDP ends at s (worth its end value in solve_smdp)
+            children = np.flatnonzero(applicable).tolist()  # line 5: for all tasks i (applicable at s)
+            if len(index) > budget.visits:
+                smdp.frontier.append(index[s])  # beyond the budget: left unexpanded
+                continue
+            may_simulate = simulated < budget.new_states
+            rows = [outcome_fn(s, i, may_simulate) for i in children]  # line 6: [succ, reward, dist] = SimulateTask(s, i)
+            if any(row is None for row in rows):
+                smdp.frontier.append(index[s])  # its outcomes need new simulations beyond the budget: left unexpanded
+                continue
+            s_idx = index[s]
+            for i, row in zip(children, rows):
+                simulated += row.new
+                r = len(smdp.row_state)
+                smdp.row_state.append(s_idx)
+                smdp.row_child.append(i)
+                smdp.row_failed.append(not row.success)  # lines 7-9: R(s, i) <- R_max, P(s|s, i) <- 1 (worth v_max)
+                smdp.row_const.append(row.reward)  # line 11: R(s, i) <- reward
+                for t, w in zip(row.targets, row.weights.tolist()):  # lines 12 and 14: P(.|s, i) <- dist; for all s' in dist
+                    j = index.get(t)
+                    if j is None:  # s' is new (line 4, when it is dequeued)
+                        j = index[t] = len(index)
+                        next_layer.append(t)  # line 15: state_queue.enqueue(s')
+                    smdp.edge_row.append(r)
+                    smdp.edge_target.append(j)
+                    smdp.edge_weight.append(w)
+        layer = next_layer
+    return smdp
+
+
+# -- the SMDP's solution, as a pure function ------------------------------------------------------
+
+
+class SolveSettings(NamedTuple):
+    """What :func:`solve_smdp` needs besides the SMDP: the learner's settings, fixed per parent."""
+
+    v_max: float  # the value of a failed (fictitious) pair
+    tol: float  # value-iteration tolerance
+    goal_directed: bool  # goal-directed ties (sb3_csrl.planning): the reach decides within ``slack``
+    slack: float
+    reach_slack: float
+    tol_reach: float  # the reach's tolerance, ``tol * (1 - gamma)``
+    reach_unknown: float  # the reach of a failed pair
+
+
+class StartValues(NamedTuple):
+    """Per SMDP state: the value and reach value iteration starts from (a warm start), which
+    stay fixed on the frontier and where the SMDP ends (there: 0, or the parent's pseudo-reward
+    at its goal, and a reach of 1 at the goal)."""
+
+    values: np.ndarray
+    reach: np.ndarray
+
+
+@dataclass
+class SolvedSMDP:
+    """An SMDP with its solution: state values and reach, Q per row, and the greedy rows
+    (``top``: a greedy choice of its state; first best on ties, goal-directed ties as
+    :func:`solve_smdp` says)."""
+
+    smdp: SMDP
+    values: np.ndarray
+    reach: np.ndarray
+    q: np.ndarray
+    top: np.ndarray
 
     def greedy_at(self, s_idx: int) -> int | None:
-        """The greedy child at state ``s_idx`` (first best on ties; goal-directed ties: see
-        :meth:`TaskSelection.solve`)."""
-        row_state = np.asarray(self.row_state)
+        """The greedy child at state ``s_idx`` (``None``: the SMDP ends there)."""
+        row_state = np.asarray(self.smdp.row_state)
         rows = np.flatnonzero((row_state == s_idx) & self.top)
         if len(rows) == 0:
             return None
-        return self.row_child[int(rows[0])]
+        return self.smdp.row_child[int(rows[0])]
 
     def greedy(self) -> dict[int, int]:
         """State index -> greedy child, for every expanded state."""
         policy: dict[int, int] = {}
         for row in np.flatnonzero(self.top).tolist():
-            policy.setdefault(self.row_state[row], self.row_child[row])
+            policy.setdefault(self.smdp.row_state[row], self.smdp.row_child[row])
         return policy
 
 
-class OutcomeCache:
-    """The learner's simulated outcomes, keyed by ((projected) state, child), and which failed."""
+def solve_smdp(smdp: SMDP, v0: StartValues, settings: SolveSettings) -> SolvedSMDP:
+    """SMDP value iteration from ``v0``: Q(s, i) = R(s, i) + E[gamma^tau V(s')], V(s) = max_i Q(s, i)
+    over the expanded states; a failed pair is worth ``v_max``; the frontier and the states where
+    the SMDP ends keep their ``v0``. Goal-directed ties as in :mod:`sb3_csrl.planning`: the reach
+    of the parent's goal, ``E[gamma^tau reach(s')]``, decides among the children within ``slack``
+    of the best Q. ``v0`` is not changed."""
+    values, reach = v0
+    row_state = np.asarray(smdp.row_state, dtype=np.int64)
+    if len(row_state) == 0:  # nothing expanded: the start is an end or the frontier
+        return SolvedSMDP(smdp, values, reach, np.zeros(0), np.zeros(0, dtype=bool))
+    row_const = np.asarray(smdp.row_const)
+    failed = np.asarray(smdp.row_failed, dtype=bool)
+    edge_row = np.asarray(smdp.edge_row, dtype=np.int64)
+    edge_target = np.asarray(smdp.edge_target, dtype=np.int64)
+    edge_weight = np.asarray(smdp.edge_weight)
+    # rows are grouped by state, in state order: a state's value is a reduceat over its rows
+    starts = np.flatnonzero(np.r_[True, row_state[1:] != row_state[:-1]])
+    owners = row_state[starts]
+    counts = np.diff(np.r_[starts, len(row_state)])
+    q = row_const.copy()
+    for _ in range(10_000):
+        # Q(s, i) = R(s, i) + sum over s' of E[gamma^tau; s'] V(s') (Algorithm 2's R and P)
+        q = row_const + np.bincount(edge_row, weights=edge_weight * values[edge_target], minlength=len(row_state))
+        q[failed] = settings.v_max  # R(s, i) = R_max with P(s|s, i) = 1
+        new = values.copy()
+        new[owners] = np.maximum.reduceat(q, starts)
+        if np.max(np.abs(new - values)) < settings.tol:
+            values = new
+            break
+        values = new
+    best = np.repeat(np.maximum.reduceat(q, starts), counts)
+    if settings.goal_directed:  # then the reach, among the children within slack of the best Q
+        eligible = q >= best - settings.slack
+        for _ in range(10_000):
+            q_reach = np.bincount(edge_row, weights=edge_weight * reach[edge_target], minlength=len(row_state))
+            q_reach[failed] = settings.reach_unknown
+            masked = np.where(eligible, q_reach, -1.0)
+            new = reach.copy()
+            new[owners] = np.maximum.reduceat(masked, starts)
+            if np.max(np.abs(new - reach)) < settings.tol_reach:
+                reach = new
+                break
+            reach = new
+        top = eligible & (masked >= np.repeat(np.maximum.reduceat(masked, starts), counts) - settings.reach_slack)
+    else:
+        top = q >= best - 1e-9
+    return SolvedSMDP(smdp, values, reach, q, top)
 
-    def __init__(self) -> None:
-        self.entries: dict[tuple[tuple[int, ...], int], TaskOutcome] = {}
-        self.failed: set[tuple[tuple[int, ...], int]] = set()  # redone when a pair becomes known
+
+# -- the outcome cache and a query's overlay of it ------------------------------------------------
+
+
+def _bounded_put(store: dict, key: Any, value: Any, max_entries: int) -> bool:
+    """Put ``key``, first clearing ``store`` whole if it holds more than ``max_entries`` (the
+    cache bound, see :class:`OutcomeCache`); True if it was cleared."""
+    cleared = len(store) > max_entries
+    if cleared:
+        store.clear()
+    store[key] = value
+    return cleared
+
+
+class OutcomeCache:
+    """The learner's simulated outcomes of one parent's children ((projected) state, child ->
+    :class:`TaskOutcome`), the SMDP values solved from them (the next solution's warm start and
+    its frontier's values), and its last solved SMDP. The one place the cache rules live:
+
+    - **Validity.** Algorithm 2 simulates only new states; these rules say when a cached outcome
+      is no longer what a new simulation would give. :meth:`check` compares the model's epoch
+      (:attr:`FactoredModel.epoch`) and the refresh period (real steps // ``smdp_refresh``)
+      with what it last saw. A pair that became known can only turn an optimistic value into a
+      real one, so a successful simulation (its path used known pairs only) stays valid and
+      only the failed ones are dropped. Everything (outcomes and values) is dropped when a
+      task's threshold was raised, when a factor switched to another parent subset (known pairs
+      can become unknown), and, once a new period began, when known distributions were
+      re-weighted since the last full drop (stochastic domains).
+    - **Reuse.** The last solved SMDP is reused while it is complete (no frontier), contains the
+      state and no outcome was dropped since (``drops``).
+    - **Bound.** Each store (outcomes, values, and the applicability memo of
+      :class:`TaskSelection`) is cleared whole when it holds more than ``max_cache`` entries,
+      before its next entry. This changes behaviour only on overflow (the benchmarks never
+      reach it).
+
+    With ``refresh`` False (SMDP-RMAX: outcomes are functions of frozen executions) the model
+    epoch does not apply: outcomes change only by :meth:`forget`.
+    """
+
+    def __init__(self, max_entries: int, refresh: bool = True) -> None:
+        self.max_entries = max_entries
+        self.refresh = refresh
+        self.entries: dict[Key, TaskOutcome] = {}
+        self.failed: set[Key] = set()  # redone when a pair becomes known
+        self.values: dict[State, tuple[float, float]] = {}  # state -> (value, reach) last solved
+        self.last: tuple[int, SolvedSMDP] | None = None  # (drops when solved, the SMDP)
+        self.drops = 0  # bumped whenever cached outcomes are dropped
+        self.simulations = 0
+        self.constructions = 0
+        self._full: tuple[int, int, int, int] | None = None  # (period, reweights, parents, thresholds) at the last full drop
+        self._known = -1  # the model's known-rows count at the last check
+        self._overlay: QueryOverlay | None = None  # the query path's (never read by the learner)
 
     def __len__(self) -> int:
         return len(self.entries)
 
-    def get(self, key: tuple[tuple[int, ...], int]) -> TaskOutcome | None:
-        """The cached outcome of a key, or ``None``."""
+    def outcome(self, key: Key) -> TaskOutcome | None:
+        """The cached outcome of ``key``, or ``None``."""
         return self.entries.get(key)
 
-    def put(self, key: tuple[tuple[int, ...], int], result: TaskOutcome) -> None:
+    get = outcome
+
+    def put(self, key: Key, result: TaskOutcome) -> None:
         """Cache an outcome (a failed one is remembered as such, to be redone)."""
-        self.entries[key] = result
+        if _bounded_put(self.entries, key, result, self.max_entries):
+            self.failed.clear()
+            self.drops += 1
         if not result.success:
             self.failed.add(key)
 
-    def clear(self) -> None:
-        """Forget every outcome."""
-        self.entries.clear()
-        self.failed.clear()
+    def pending(self, epoch: tuple[int, int, int, int], period: int) -> str | None:
+        """What :meth:`check` would drop now: ``ALL``, the ``FAILED`` outcomes, or nothing (``None``)."""
+        if not self.refresh:
+            return None
+        if self._full is None:
+            return ALL
+        known, reweights, parents, thresholds = epoch
+        full_period, full_reweights, full_parents, full_thresholds = self._full
+        if (period != full_period and reweights != full_reweights) or parents != full_parents or thresholds != full_thresholds:
+            return ALL
+        return FAILED if known != self._known else None
 
-    def drop_failed(self) -> bool:
-        """Forget the failed outcomes; True if there were any."""
-        dropped = bool(self.failed)
-        for key in self.failed:
+    def check(self, epoch: tuple[int, int, int, int], period: int) -> OutcomeCache:
+        """Drop what the model's change since the last check can have made stale (the rules
+        above); returns the cache."""
+        drop = self.pending(epoch, period)
+        if drop is ALL:
+            self.entries.clear()
+            self.failed.clear()
+            self.values.clear()
+            self.drops += 1
+            self._full = (period, epoch[1], epoch[2], epoch[3])
+        elif drop is FAILED:
+            if self.failed:
+                for key in self.failed:
+                    self.entries.pop(key, None)
+                self.failed.clear()
+                self.drops += 1
+        if drop is not None:
+            self._known = epoch[0]
+        return self
+
+    def forget(self, key: Key | None = None) -> None:
+        """Drop one outcome (``None``: every outcome; the values stay): SMDP-RMAX's records changed."""
+        if key is None:
+            self.entries.clear()
+            self.failed.clear()
+        else:
             self.entries.pop(key, None)
-        self.failed.clear()
-        return dropped
+        self.drops += 1
+
+    def overlay(self, epoch: tuple[int, int, int, int], period: int) -> QueryOverlay:
+        """A query's view of this cache as the next check will leave it (kept while neither
+        the model nor the cache moved on)."""
+        reads = self.pending(epoch, period)
+        key = (epoch, self.drops, reads) if self.refresh else (self.drops,)
+        if self._overlay is None or self._overlay.key != key:
+            self._overlay = QueryOverlay(self, reads, key)
+        return self._overlay
+
+    # -- what a construction reads and keeps (the query overlay answers the same) --------------
+
+    def of(self, selection: TaskSelection) -> OutcomeCache:
+        """Another parent's store of this kind (a composite child simulated for this parent): its learner's cache, checked."""
+        return selection.learner_store()
+
+    def plan(self, node: NodeModel) -> NodeModel:
+        """The leaf task's node to simulate: planned in place (the learner's path)."""
+        node.plan()
+        return node
+
+    def reuse(self, state: State) -> SolvedSMDP | None:
+        """The last solved SMDP, if it serves ``state`` (complete, contains it, nothing dropped since)."""
+        last = self.last
+        if last is not None and last[0] == self.drops and not last[1].smdp.frontier and state in last[1].smdp.index:
+            return last[1]
+        return None
+
+    def keep(self, state: State, solved: SolvedSMDP) -> None:
+        """Keep a new solution: its SMDP for reuse, its values for the next warm start."""
+        self.last = (self.drops, solved)
+        if len(solved.q) == 0:
+            return  # nothing was solved: no values to keep
+        if len(self.values) > self.max_entries:
+            self.values.clear()
+        order = list(solved.smdp.index)
+        kept = ~np.zeros(len(order), dtype=bool)
+        kept[solved.smdp.frontier] = False
+        for k in np.flatnonzero(kept).tolist():
+            self.values[order[k]] = (float(solved.values[k]), float(solved.reach[k]))
 
 
-class QueryOutcomes:
-    """The query path's outcomes: the learner's, read as its next cache check will leave them
-    (``pending``, see :meth:`TaskSelection._pending`), and the query's own simulations beside
-    them. Nothing is written to the learner's cache."""
+class QueryOverlay:
+    """A query's copy-on-write view of an :class:`OutcomeCache`: it reads the learner's
+    outcomes that the learner's next check keeps (``reads``: ``None`` all, ``FAILED`` all but
+    the failed, ``ALL`` none), the learner's values (warm start) and its last SMDP where the
+    learner would reuse it; the query's own simulations and solutions go to the overlay only."""
 
-    def __init__(self, learner: OutcomeCache, pending: str | None) -> None:
-        self.learner = learner
-        self.pending = pending
-        self.entries: dict[tuple[tuple[int, ...], int], TaskOutcome] = {}
+    def __init__(self, cache: OutcomeCache, reads: str | None, key: tuple) -> None:
+        self.cache = cache
+        self.reads = reads
+        self.key = key
+        self.entries: dict[Key, TaskOutcome] = {}
+        self.values = cache.values  # read, never written
+        self.solved: dict[State, SolvedSMDP] = {}
+        self.simulations = 0  # the query's own, apart (never in the learner's figures)
+        self.constructions = 0
 
-    def get(self, key: tuple[tuple[int, ...], int]) -> TaskOutcome | None:
-        """The query's own outcome of a key, else the learner's where its next check keeps it."""
+    def get(self, key: Key) -> TaskOutcome | None:
+        """The query's own outcome of ``key``, else the learner's where its next check keeps it."""
         hit = self.entries.get(key)
-        if hit is None and self.pending != "all":
-            hit = self.learner.get(key)
-            if hit is not None and self.pending == "failed" and key in self.learner.failed:
+        if hit is None and self.reads is not ALL:
+            hit = self.cache.entries.get(key)
+            if hit is not None and self.reads is FAILED and key in self.cache.failed:
                 return None
         return hit
 
-    def put(self, key: tuple[tuple[int, ...], int], result: TaskOutcome) -> None:
+    def put(self, key: Key, result: TaskOutcome) -> None:
         """Keep an outcome the query simulated (never in the learner's cache)."""
         self.entries[key] = result
 
+    def of(self, selection: TaskSelection) -> QueryOverlay:
+        """Another parent's store of this kind (a composite child simulated for this parent): its query overlay."""
+        return selection.query_store()
 
-@dataclass
-class SolvedSMDP:
-    """A solved SMDP and the stamp of the cached outcomes it was built from (see
-    :meth:`TaskSelection._stamp`): reused while the stamp holds."""
+    def plan(self, node: NodeModel) -> NodeModel:
+        """The leaf task's node to simulate: a planned copy where re-plans are pending (see
+        :meth:`NodeModel.planned`), so the learner plans only when it acts."""
+        return node.planned()
 
-    stamp: tuple[int, ...]
-    smdp: SMDP
+    def reuse(self, state: State) -> SolvedSMDP | None:
+        """The query's own solution from ``state``, else the learner's last where it serves."""
+        solved = self.solved.get(state)
+        if solved is None and self.reads is None:
+            solved = self.cache.reuse(state)
+        return solved
+
+    def keep(self, state: State, solved: SolvedSMDP) -> None:
+        """Keep the query's solution: for every state of a complete SMDP, else for ``state``."""
+        if not solved.smdp.frontier:
+            self.solved.update(dict.fromkeys(solved.smdp.index, solved))
+        else:
+            self.solved[state] = solved
 
 
-@dataclass
-class QueryCache:
-    """The query path's own outcomes and solved SMDPs (by start state), valid for ``key``
-    (see :meth:`TaskSelection._query_key`)."""
-
-    key: tuple
-    outcomes: QueryOutcomes
-    solved: dict[tuple[int, ...], SMDP] = field(default_factory=dict)
+Store = OutcomeCache | QueryOverlay
 
 
-@dataclass(frozen=True)
-class CacheStamp:
-    """What the cached outcomes were last checked against (see :meth:`TaskSelection._pending`)."""
+# -- one parent's task selection ---------------------------------------------------------------------
 
-    period: int = -1  # core.steps // smdp_refresh
-    reweights: int = -1  # model.reweights: known distributions re-weighted
-    raises: int = 0  # core.threshold_raises
-    structure: int = -1  # model.structure_version: pairs that became known
-    parents: int = 0  # model.sources_version: a factor switched parent subsets (parent learning)
+
+class SimulatedOutcomes:
+    """SimulateTask (Algorithm 3) of a parent's children as ConstructSMDP reads it (line 6),
+    through one store (the learner's cache or a query's overlay), for one decision (the model
+    does not change during it: each child's projection is computed once)."""
+
+    def __init__(self, selection: TaskSelection, store: Store) -> None:
+        self.selection = selection
+        self.store = store
+        self.features: list[Any] = [_UNSET] * len(selection.children)
+
+    def __call__(self, state: State, i: int, simulate: bool = True) -> Row | None:
+        """The :class:`Row` of (``state``, child ``i``), with full next states (see :data:`OutcomeFn`)."""
+        result, features, new = self.outcome(state, i, simulate)
+        if result is None:
+            return None
+        if not result.success:
+            return Row(False, self.selection.core.v_max, [], _NO_WEIGHTS, new)
+        mean, targets, weights = result.backup_terms(self.selection.core.gamma)
+        if features is not None:
+            full = list(state)
+            expanded = []
+            for target in targets:
+                for f, v in zip(features, target):
+                    full[f] = v
+                expanded.append(tuple(full))
+            targets = expanded
+        return Row(True, mean, targets, weights, new)
+
+    def projection(self, i: int) -> np.ndarray | None:
+        """Features the outcome of child ``i`` depends on, or ``None`` (all of them).
+
+        A leaf task's policy, rewards, termination and in-task factors read its own features
+        only (Theorem 1: parents lie inside ``F_i``). If moreover every component outside the
+        task keeps its value under the task's actions (see
+        :meth:`PackedRootModel.static_factors`), the outcome is a function of the projected
+        state: one simulation serves every state with the same values of ``F_i`` (eight
+        objects: a delivery's route does not depend on where the other objects are).
+        """
+        features = self.features[i]
+        if features is _UNSET:
+            sel = self.selection
+            outside = sel.outside.get(i)
+            static = outside is not None and sel.core.packed.static_factors()[outside].all()
+            features = self.features[i] = sel.child_features[i] if static else None
+        return features
+
+    def outcome(self, state: State, i: int, simulate: bool) -> tuple[TaskOutcome | None, np.ndarray | None, bool]:
+        """(outcome of child ``i`` from ``state`` (``None``: not cached and not ``simulate``),
+        the features its states hold (``None``: all), whether it was newly simulated)."""
+        features = self.projection(i)
+        key = ((state if features is None else tuple(state[f] for f in features)), i)
+        store = self.store
+        hit = store.get(key)
+        if hit is not None:
+            return hit, features, False
+        if not simulate:
+            return None, features, False
+        sel = self.selection
+        core = sel.core
+        child = sel.children[i]
+        # The rollouts' seed is a function of what is simulated and of the learning history,
+        # not a draw from the generator: a cache hit then consumes nothing, so a loaded model
+        # (whose cache starts empty) and a query simulate exactly like the learner.
+        seed_key = np.array([*key[0], i, sel.level, core.model.version, core.base_seed], dtype=np.int64)
+        seed = zlib.crc32(seed_key.tobytes()) & 0x7FFFFFFF
+        node = core.nodes.get(child.name)
+        if node is not None:
+            result = simulate_task(
+                core.packed, store.plan(node), np.asarray(state), num_sim=core.num_sim, num_steps=core.num_steps,
+                gamma=core.gamma, seed=seed, learned_termination=core.learned_termination,
+            )
+            if features is not None and result.success:
+                result.states = result.states[:, features]
+        else:  # a composite child: its own SMDP policy, through its store of the same kind
+            composite = core.selections[child.name]
+            result = composite.simulate(state, seed, store.of(composite))
+        store.put(key, result)
+        store.simulations += 1
+        return result, features, True
 
 
 class TaskSelection:
-    """The task-selection SMDP of one parent node.
+    """The task-selection SMDP of one parent node (Algorithm 2 over Algorithm 3's outcomes).
 
-    The learner's path (:meth:`choose`) caches outcomes, keeps the SMDP's values across
-    calls and reuses its last solution; the query path (:meth:`query_choice`, for
-    ``predict``) reads all of that and writes none of it: its own simulations go to a
-    separate :class:`QueryOutcomes`, so queries never change what is learned. Both share
-    the memos of pure functions (applicability masks, projections), whose entries do not
-    depend on who computed them.
+    The learner's path (:meth:`choose`) reads and writes its :class:`OutcomeCache`; the query
+    path (:meth:`query_choice`, for ``predict``) reads it through a :class:`QueryOverlay` and
+    writes none of it, so queries never change what is learned. Both share the applicability
+    memo (a pure function of the state).
 
     :param core: the learner (model, node models, parameters, random generator)
     :param parent: the parent node's name (``"root"`` or a composite task)
+    :param selector: how this parent picks its child (its mode's :class:`Selector`)
     """
 
-    def __init__(self, core: Learner, parent: str) -> None:
+    outcomes_class: type = SimulatedOutcomes  # SimulateTask through a store
+    refresh = True  # the model epoch's cache rules apply (see OutcomeCache)
+
+    def __init__(self, core: Learner, parent: str, selector: Selector | None = None) -> None:
         self.core = core
         h = core.hierarchy
         self.parent = parent
+        self.selector = selector if selector is not None else SELECTION_MODES["simulation"]
         self.level = 0 if parent == "root" else 1 + [n.name for n in h.nodes].index(parent)
         self.children: list[Task] = [h.node(c) for c in (h.root if parent == "root" else h.node(parent).children) if isinstance(h.node(c), Task)]
         self.names = [c.name for c in self.children]
         self.goal = h.goal if parent == "root" else h.node(parent).goal
-        self._outcomes = OutcomeCache()
-        self._masks: dict[tuple[int, ...], tuple[np.ndarray, bool]] = {}  # state -> (applicable, finished)
-        self._values: dict[tuple[int, ...], float] = {}  # the SMDP's values, kept across calls
-        self._reach: dict[tuple[int, ...], float] = {}  # and their reach of the parent's goal
         # goal-directed ties (sb3_csrl.planning) where the parent has a goal to reach
         self.goal_directed = bool(core.goal_directed and self.goal is not None)
         self.slack, self.reach_slack = goal_slacks(core.tol, core.gamma) if self.goal_directed else (1e-9, 1e-9)
         self.pseudo_reward = None if parent == "root" else h.node(parent).pseudo_reward
-        self._stamp_checked = CacheStamp()
-        self._epoch = 0  # bumped whenever cached outcomes are dropped
-        self._features = [np.array(h.node_features(c.name), dtype=np.int64) for c in self.children]
-        self._outside: dict[int, np.ndarray] = {}  # child -> factor ids outside its features
-        self._projections: tuple[int, dict[int, np.ndarray | None]] = (-1, {})  # per model version
-        self._last: SolvedSMDP | None = None  # the learner's last solved SMDP
-        self._query: QueryCache | None = None  # the query path's outcomes and SMDPs
-        self.constructions = 0
-        self.simulations = 0
-        self.query_simulations = 0  # the query path's, apart (never in the learner's figures)
+        self.cache = OutcomeCache(core.max_cache, self.refresh)
+        self._masks: dict[State, tuple[np.ndarray, bool]] = {}  # pure memo: state -> (applicable, finished)
+        self.child_features = [np.array(h.node_features(c.name), dtype=np.int64) for c in self.children]
+        self.outside: dict[int, np.ndarray] = {}  # leaf child -> factor ids outside its features (structure)
+        if self.refresh:
+            packed = core.packed
+            for i, child in enumerate(self.children):
+                node = core.nodes.get(child.name)
+                if node is not None:
+                    in_task = {c.index for c in node.components}
+                    self.outside[i] = np.unique(
+                        [packed.factor_id[a, k] for a in node.actions.tolist() for k in range(packed.n_components) if k not in in_task]
+                    ).astype(np.int64)
+
+    @property
+    def simulations(self) -> int:
+        """The learner's simulations (queries' are not counted)."""
+        return self.cache.simulations
+
+    @property
+    def constructions(self) -> int:
+        """The learner's SMDP constructions."""
+        return self.cache.constructions
 
     # -- applicability ----------------------------------------------------------------------
 
@@ -249,185 +633,74 @@ class TaskSelection:
             return np.zeros(states.shape[0], dtype=bool)
         return condition_mask(self.goal, self.core.hierarchy.columns(states), states.shape[0])
 
-    def masks(self, state: tuple[int, ...]) -> tuple[np.ndarray, bool]:
+    def masks(self, state: State) -> tuple[np.ndarray, bool]:
         """(applicable children, parent goal holds) at one state; the conditions never change,
-        so this is memoized (bounded like the simulations)."""
+        so this is memoized (bounded like the cache)."""
         hit = self._masks.get(state)
         if hit is None:
-            if len(self._masks) > self.core.max_cache:
-                self._masks.clear()
             arr = np.asarray([state], dtype=np.int64)
-            hit = self._masks[state] = (self.applicable(arr)[0], bool(self.finished(arr)[0]))
+            hit = (self.applicable(arr)[0], bool(self.finished(arr)[0]))
+            _bounded_put(self._masks, state, hit, self.core.max_cache)
         return hit
+
+    def masks_of(self, states: list[State]) -> list[tuple[np.ndarray, bool]]:
+        """:meth:`masks` of many states, the missing ones computed in one vectorized call
+        (ConstructSMDP's ``applicable_fn``)."""
+        memo = self._masks
+        missing = list(dict.fromkeys(st for st in states if st not in memo))
+        if missing:
+            if len(memo) + len(missing) > self.core.max_cache:
+                memo.clear()
+                missing = list(dict.fromkeys(states))
+            arr = np.asarray(missing, dtype=np.int64)
+            for st, app, fin in zip(missing, self.applicable(arr), self.finished(arr).tolist()):
+                memo[st] = (app, fin)
+        return [memo[st] for st in states]
+
+    def applicable_children(self, state: State) -> np.ndarray:
+        """Indices of the children that can start in ``state``."""
+        return np.flatnonzero(self.masks(state)[0])
+
+    # -- the stores: the learner's cache, checked, or a query's overlay of it ---------------------
+
+    def learner_store(self) -> OutcomeCache:
+        """The learner's cache, checked against the model as it stands (see :class:`OutcomeCache`)."""
+        core = self.core
+        return self.cache.check(core.model.epoch, core.steps // core.smdp_refresh)
+
+    def query_store(self) -> QueryOverlay:
+        """A query's overlay of the learner's cache (see :class:`QueryOverlay`)."""
+        core = self.core
+        return self.cache.overlay(core.model.epoch, core.steps // core.smdp_refresh)
+
 
     # -- outcomes (Algorithm 3, with recursion for composite children) -------------------------
 
-    def _pending(self) -> tuple[str | None, CacheStamp]:
-        """What the learner's next cache check drops, without dropping it: ``"all"``, the
-        ``"failed"`` outcomes or nothing (``None``), and the stamp it checks against then.
-        Algorithm 2 simulates only states that are new; these rules say when a cached
-        outcome is no longer the one a new simulation would give.
-
-        A pair becoming known can only turn an optimistic value into a real one, so a
-        simulation that succeeded (its path used known pairs only, and no optimistic detour
-        was preferred on it) stays valid; only failed simulations are redone. Everything is
-        redone every ``smdp_refresh`` steps if known distributions were re-weighted since
-        (stochastic domains), when a task's threshold was raised and when a factor switched
-        to another parent subset (an accepted subset refuted: known pairs can become unknown).
-        """
-        core, last = self.core, self._stamp_checked
-        model = core.model
-        now = CacheStamp(core.steps // core.smdp_refresh, model.reweights, core.threshold_raises, model.structure_version, model.sources_version)
-        stale = now.period != last.period and now.reweights != last.reweights  # stochastic drift
-        if stale or now.raises != last.raises or now.parents != last.parents or len(self._outcomes) > core.max_cache:
-            return "all", now
-        if now.structure != last.structure:
-            return "failed", CacheStamp(last.period, last.reweights, last.raises, now.structure, last.parents)
-        return None, last
-
-    def _check_cache(self) -> None:
-        """The learner's cache check: drop what a model change can affect (Algorithm 2's
-        parameters are re-simulated), see :meth:`_pending`."""
-        pending, stamp = self._pending()
-        if pending == "all":
-            self._epoch += 1
-            self._outcomes.clear()
-            self._values.clear()
-            self._reach.clear()
-        elif pending == "failed":
-            self._epoch += self._outcomes.drop_failed()
-        self._stamp_checked = stamp
-
-    def _store(self, query: bool) -> OutcomeCache | QueryOutcomes:
-        """Where outcomes are read and written: the learner's cache, or the query's (renewed
-        when the model or the learner's cache moved on)."""
-        if not query:
-            self._check_cache()
-            return self._outcomes
-        pending, _ = self._pending()
-        key = self._query_key(pending)
-        if self._query is None or self._query.key != key:
-            self._query = QueryCache(key, QueryOutcomes(self._outcomes, pending))
-        return self._query.outcomes
-
-    def _query_key(self, pending: str | None) -> tuple:
-        """What the query's own outcomes depend on: the model and the learner's cache."""
-        return (self.core.model.version, self.core.threshold_raises, self._epoch, pending)
-
-    def projection(self, i: int) -> np.ndarray | None:
-        """Features the outcome of child ``i`` depends on, or ``None`` (all of them).
-
-        A leaf task's policy, rewards, termination and in-task factors read its own features
-        only (Theorem 1: parents lie inside ``F_i``). If moreover every component outside the
-        task keeps its value under the task's actions (see
-        :meth:`PackedRootModel.static_factors`), the outcome is a function of the projected
-        state: one simulation serves every state with the same values of ``F_i`` (eight
-        objects: a delivery's route does not depend on where the other objects are).
-        Memoized per model version (a function of the model alone).
-        """
-        version = self.core.model.version
-        if self._projections[0] != version:  # static factors change only with the model
-            self._projections = (version, {})
-        hit = self._projections[1].get(i, False)
-        if hit is not False:
-            return hit
-        result = self._projections[1][i] = self._projection(i)
-        return result
-
-    def _projection(self, i: int) -> np.ndarray | None:
-        node = self.core.nodes.get(self.children[i].name)
-        if node is None:
-            return None  # a composite child: its SMDP reads every feature
-        static = self.core.packed.static_factors()
-        outside = self._outside.get(i)
-        if outside is None:
-            packed = self.core.packed
-            in_task = {c.index for c in node.components}
-            outside = self._outside[i] = np.unique(
-                [packed.factor_id[a, k] for a in node.actions.tolist() for k in range(packed.n_components) if k not in in_task]
-            ).astype(np.int64)
-        return self._features[i] if static[outside].all() else None
-
-    def outcome(self, state: tuple[int, ...], i: int, query: bool = False) -> TaskOutcome:
-        """Simulated outcome of running child ``i`` from ``state``, with full final states."""
-        result, features = self._simulated(state, i, query)
+    def outcome(self, state: State, i: int) -> TaskOutcome:
+        """The learner's outcome of running child ``i`` from ``state``, with full final states
+        (simulated if not cached)."""
+        result, features, _ = self.outcomes_class(self, self.learner_store()).outcome(state, i, True)
         if features is None or not result.success:
             return result
         states = np.repeat(np.asarray([state], dtype=np.int64), len(result.returns), axis=0)
         states[:, features] = result.states
         return TaskOutcome(True, states, result.durations, result.returns, result.ended)
 
-    def _key(self, state: tuple[int, ...], i: int) -> tuple[tuple[tuple[int, ...], int], np.ndarray | None]:
-        """The cache key of (state, child ``i``) and the features it keeps (``None``: all)."""
-        features = self.projection(i)
-        return ((state if features is None else tuple(state[f] for f in features)), i), features
-
-    def _simulated(self, state: tuple[int, ...], i: int, query: bool = False) -> tuple[TaskOutcome, np.ndarray | None]:
-        """Simulated outcome of running child ``i`` from ``state`` (cached), and the
-        features its states hold (``None``: all; else :meth:`projection`)."""
-        store = self._store(query)
-        key, features = self._key(state, i)
-        hit = store.get(key)
-        if hit is not None:
-            return hit, features
-        core = self.core
-        child = self.children[i]
-        # The rollouts' seed is a function of what is simulated and of the learning history,
-        # not a draw from the generator: a cache hit then consumes nothing, so a loaded model
-        # (whose cache starts empty) and a query simulate exactly like the learner.
-        seed_key = np.array([*key[0], i, self.level, core.model.version, core.base_seed], dtype=np.int64)
-        seed = zlib.crc32(seed_key.tobytes()) & 0x7FFFFFFF
-        if child.name in core.nodes:
-            node = core.nodes[child.name]
-            if query:
-                node = node.planned()
-            else:
-                node.plan()
-            result = simulate_task(
-                core.packed, node, np.asarray(state), num_sim=core.num_sim, num_steps=core.num_steps,
-                gamma=core.gamma, seed=seed, learned_termination=core.learned_termination,
-            )
-            if features is not None and result.success:
-                result.states = result.states[:, features]
-        else:
-            result = core.selections[child.name].simulate(state, seed, query)
-        store.put(key, result)
-        if query:
-            self.query_simulations += 1
-        else:
-            self.simulations += 1
-        return result, features
-
-    def successors(self, state: tuple[int, ...], i: int, query: bool = False) -> tuple[TaskOutcome, float, list[tuple[int, ...]], np.ndarray]:
-        """The outcome of child ``i`` from ``state`` and its SMDP backup terms with full
-        next states: (outcome, mean return, non-final next states, their weights)."""
-        result, features = self._simulated(state, i, query)
-        if not result.success:
-            return result, self.core.v_max, [], _NO_WEIGHTS
-        mean, targets, weights = result.backup_terms(self.core.gamma)
-        if features is not None:
-            full = list(state)
-            expanded = []
-            for target in targets:
-                for f, v in zip(features, target):
-                    full[f] = v
-                expanded.append(tuple(full))
-            targets = expanded
-        return result, mean, targets, weights
-
-    def _full_state(self, state: tuple[int, ...], i: int, result: TaskOutcome, k: int) -> tuple[int, ...]:
+    def _full_state(self, state: State, i: int, result: TaskOutcome, k: int) -> State:
         """Rollout ``k``'s final state as a full state."""
         values = result.states[k].tolist()
         if len(values) == len(state):
             return tuple(values)
         full = list(state)
-        for f, v in zip(self._features[i], values):
+        for f, v in zip(self.child_features[i], values):
             full[f] = v
         return tuple(full)
 
-    def simulate(self, state: tuple[int, ...], seed: int, query: bool = False) -> TaskOutcome:
-        """Roll out this node's own SMDP policy (a composite child at the level above)."""
+    def simulate(self, state: State, seed: int, store: Store) -> TaskOutcome:
+        """Roll out this node's own SMDP policy (a composite child at the level above), reading
+        and writing ``store`` (this node's)."""
         core = self.core
+        outcomes = self.outcomes_class(self, store)
         rng = np.random.default_rng(seed)
         n_sim = core.num_sim
         F = len(state)
@@ -436,18 +709,18 @@ class TaskSelection:
         out_ret = np.zeros(n_sim)
         out_ended = np.zeros(n_sim, dtype=bool)
         deterministic = True
-        policy: dict[tuple[int, ...], int] = {}
+        policy: dict[State, int] = {}
         for n in range(n_sim):
             s, ret, disc, steps, ended = state, 0.0, 1.0, 0, False
             while not (ended or self.masks(s)[1]):
                 if s not in policy:
                     if not self.masks(s)[0].any():
                         break  # no child can start: the composite task ends here
-                    policy.update(self.policy_from(s, query))
+                    policy.update(self.policy_from(s, store))
                 i = policy.get(s)
                 if i is None:
                     break  # no child can start: the composite task ends here
-                result, _ = self._simulated(s, i, query)
+                result, _, _ = outcomes.outcome(s, i, True)
                 if not result.success:
                     return TaskOutcome(success=False)
                 k = int(rng.integers(len(result.returns))) if len(result.returns) > 1 else 0
@@ -469,288 +742,117 @@ class TaskSelection:
 
     # -- the SMDP (Algorithm 2) and its solution ------------------------------------------------
 
-    def _prefetch_masks(self, states: list[tuple[int, ...]]) -> list[tuple[np.ndarray, bool]]:
-        """:meth:`masks` of many states, the missing ones computed in one vectorized call."""
-        missing = [st for st in states if st not in self._masks]
-        if missing:
-            if len(self._masks) + len(missing) > self.core.max_cache:
-                self._masks.clear()
-                missing = list(dict.fromkeys(states))
-            arr = np.asarray(missing, dtype=np.int64)
-            for st, app, fin in zip(missing, self.applicable(arr), self.finished(arr).tolist()):
-                self._masks[st] = (app, fin)
-        return [self._masks[st] for st in states]
-
-    def construct(self, state: tuple[int, ...], query: bool = False) -> SMDP:
-        """Breadth-first over the states the children's outcomes reach (Algorithm 2).
-
-        A state whose outcomes are all cached costs no simulation ("if s is new": the
-        outcomes persist across calls); at most ``max_smdp_states`` states are newly
-        simulated per call and ``VISIT_FACTOR`` times as many visited. States left
-        unexpanded form the frontier, valued by what an earlier solution found for them
-        (0 if none).
-        """
-        store = self._store(query)
-        if not query:
-            self.constructions += 1
+    def solve_settings(self) -> SolveSettings:
+        """:func:`solve_smdp`'s settings for this parent."""
         core = self.core
-        smdp = SMDP(state)
-        index = smdp.index
-        simulations = (lambda: self.query_simulations) if query else (lambda: self.simulations)
-        budget = simulations() + core.max_smdp_states
-        limit = VISIT_FACTOR * core.max_smdp_states
-        layer = [state]
-        while layer:
-            next_layer: list[tuple[int, ...]] = []
-            for s, (applicable, finished) in zip(layer, self._prefetch_masks(layer)):
-                if finished or not applicable.any():
-                    continue  # the SMDP ends here (worth 0)
-                children = np.flatnonzero(applicable).tolist()
-                if len(index) > limit or (simulations() >= budget and not all(self._is_cached(store, s, i) for i in children)):
-                    smdp.frontier.append(index[s])
-                    continue
-                s_idx = index[s]
-                for i in children:
-                    result, mean, targets, weights = self.successors(s, i, query)
-                    row = len(smdp.row_state)
-                    smdp.row_state.append(s_idx)
-                    smdp.row_child.append(i)
-                    smdp.row_failed.append(not result.success)
-                    smdp.row_const.append(mean)
-                    for t, w in zip(targets, weights.tolist()):
-                        j = index.get(t)
-                        if j is None:
-                            j = index[t] = len(index)
-                            next_layer.append(t)
-                        smdp.edge_row.append(row)
-                        smdp.edge_target.append(j)
-                        smdp.edge_weight.append(w)
-            layer = next_layer
-        return smdp
+        return SolveSettings(
+            core.v_max, core.tol, self.goal_directed, self.slack, self.reach_slack, core.tol * (1.0 - core.gamma), core.reach_unknown,
+        )
 
-    def _is_cached(self, store: OutcomeCache | QueryOutcomes, state: tuple[int, ...], i: int) -> bool:
-        return store.get(self._key(state, i)[0]) is not None
-
-    def is_cached(self, state: tuple[int, ...], i: int) -> bool:
-        """The learner has the outcome of child ``i`` from ``state`` (no simulation needed)."""
-        return self._is_cached(self._outcomes, state, i)
-
-    def solve(self, smdp: SMDP, query: bool = False) -> np.ndarray:
-        """SMDP value iteration: Q(s, i) = R(s, i) + E[gamma^tau V(s')]; failed pairs are worth
-        v_max, states without rows (the SMDP ends there) 0 (the parent's pseudo-reward at its
-        goal), frontier states keep the value an earlier solution gave them. Goal-directed
-        ties as in :mod:`sb3_csrl.planning`: the reach of the parent's goal,
-        ``E[gamma^tau reach(s')]`` (1 at the goal, 0 where the SMDP ends elsewhere or the episode
-        ends), decides among the children within ``slack`` of the best Q. Sets ``smdp.q`` and
-        ``smdp.top`` (the greedy rows) and returns the state values; the learner keeps them
-        (and the reach) as the next solution's warm start, a query does not."""
-        core = self.core
+    def start_values(self, smdp: SMDP, warm: dict[State, tuple[float, float]]) -> StartValues:
+        """:func:`solve_smdp`'s start: the values ``warm`` holds (earlier solutions; 0 if none),
+        and where the SMDP ends 0 (the parent's pseudo-reward at its goal), with a reach of 1
+        at the parent's goal and 0 elsewhere."""
         order = list(smdp.index)
         n = len(order)
         values = np.zeros(n)
         reach = np.zeros(n)
-        fixed = np.zeros(n, dtype=bool)
-        fixed[smdp.frontier] = True
         for k, st in enumerate(order):
-            v = self._values.get(st)
-            if v is not None:
-                values[k] = v  # warm start (and the frontier's value)
-                reach[k] = self._reach.get(st, 0.0)
-        row_state = np.asarray(smdp.row_state, dtype=np.int64)
-        ends = ~fixed
-        ends[row_state] = False
+            hit = warm.get(st)
+            if hit is not None:
+                values[k], reach[k] = hit  # warm start (and the frontier's value)
+        ends = smdp.ends()
         values[ends] = 0.0  # no applicable child, or the parent's goal: the SMDP ends there
         reach[ends] = 0.0
         if self.goal_directed or self.pseudo_reward is not None:
-            end_states = [order[k] for k in np.flatnonzero(ends).tolist()]
+            end_idx = np.flatnonzero(ends)
             at_goal = np.zeros(n, dtype=bool)
-            at_goal[np.flatnonzero(ends)] = [m[1] for m in self._prefetch_masks(end_states)]
+            at_goal[end_idx] = [m[1] for m in self.masks_of([order[k] for k in end_idx.tolist()])]
             reach[at_goal] = 1.0
             if self.pseudo_reward is not None and at_goal.any():
                 states = np.asarray([order[k] for k in np.flatnonzero(at_goal).tolist()], dtype=np.int64)
-                h = core.hierarchy
-                values[at_goal] = pseudo_reward_values(self.pseudo_reward, h.columns(states), len(states))
-        if len(row_state) == 0:
-            smdp.q = np.zeros(0)
-            smdp.top = np.zeros(0, dtype=bool)
-            return values
-        row_const = np.asarray(smdp.row_const)
-        failed = np.asarray(smdp.row_failed, dtype=bool)
-        edge_row = np.asarray(smdp.edge_row, dtype=np.int64)
-        edge_target = np.asarray(smdp.edge_target, dtype=np.int64)
-        edge_weight = np.asarray(smdp.edge_weight)
-        # rows are grouped by state, in state order: a state's value is a reduceat over its rows
-        starts = np.flatnonzero(np.r_[True, row_state[1:] != row_state[:-1]])
-        owners = row_state[starts]
-        counts = np.diff(np.r_[starts, len(row_state)])
-        tol_reach = core.tol * (1.0 - core.gamma)
-        reach_unknown = core.reach_unknown
-        q = row_const.copy()
-        for _ in range(10_000):
-            q = row_const + np.bincount(edge_row, weights=edge_weight * values[edge_target], minlength=len(row_state))
-            q[failed] = core.v_max
-            new = values.copy()
-            new[owners] = np.maximum.reduceat(q, starts)
-            if np.max(np.abs(new - values)) < core.tol:
-                values = new
-                break
-            values = new
-        smdp.q = q
-        best = np.repeat(np.maximum.reduceat(q, starts), counts)
-        if self.goal_directed:  # then the reach, among the children within slack of the best Q
-            eligible = q >= best - self.slack
-            for _ in range(10_000):
-                q_reach = np.bincount(edge_row, weights=edge_weight * reach[edge_target], minlength=len(row_state))
-                q_reach[failed] = reach_unknown
-                masked = np.where(eligible, q_reach, -1.0)
-                new = reach.copy()
-                new[owners] = np.maximum.reduceat(masked, starts)
-                if np.max(np.abs(new - reach)) < tol_reach:
-                    reach = new
-                    break
-                reach = new
-            smdp.top = eligible & (masked >= np.repeat(np.maximum.reduceat(masked, starts), counts) - self.reach_slack)
-        else:
-            smdp.top = q >= best - 1e-9
-        if not query:
-            if len(self._values) > core.max_cache:
-                self._values.clear()
-                self._reach.clear()
-            for k in np.flatnonzero(~fixed).tolist():
-                self._values[order[k]] = float(values[k])
-                self._reach[order[k]] = float(reach[k])
-        return values
+                values[at_goal] = pseudo_reward_values(self.pseudo_reward, self.core.hierarchy.columns(states), len(states))
+        return StartValues(values, reach)
 
-    def _stamp(self) -> tuple[int, ...]:
-        """What a solved SMDP depends on: the cached outcomes (a model change that drops none
-        leaves every outcome, and so the SMDP, as it was)."""
-        return (self.core.threshold_raises, self._stamp_checked.period, self._stamp_checked.reweights, self._epoch)
+    def solved(self, state: State, store: Store | None = None) -> SolvedSMDP:
+        """The solved SMDP to act on from ``state`` (Algorithm 2, then its solution), through
+        ``store`` (default: the learner's cache): the store's reusable one, else a new one."""
+        store = self.learner_store() if store is None else store
+        solved = store.reuse(state)
+        if solved is None:
+            store.constructions += 1
+            core = self.core
+            budget = Budget(core.max_smdp_states, VISIT_FACTOR * core.max_smdp_states)
+            smdp = construct_smdp(state, self.outcomes_class(self, store), self.masks_of, budget)
+            solved = solve_smdp(smdp, self.start_values(smdp, store.values), self.solve_settings())
+            store.keep(state, solved)
+        return solved
 
-    def _solved(self, state: tuple[int, ...], query: bool = False) -> SMDP:
-        """The solved SMDP to act on from ``state``: the last one if it is complete (no
-        frontier), nothing changed since and it contains ``state``; else a new one. A query
-        reuses the learner's last SMDP where the learner would, and keeps its own apart."""
-        if query:
-            store = self._store(True)
-            smdp = self._query.solved.get(state)
-            if smdp is None and store.pending is None and self._reusable(state):
-                smdp = self._last.smdp
-            if smdp is None:
-                smdp = self.construct(state, True)
-                self.solve(smdp, True)
-                if not smdp.frontier:
-                    self._query.solved.update(dict.fromkeys(smdp.index, smdp))
-                else:
-                    self._query.solved[state] = smdp
-            return smdp
-        self._check_cache()
-        if self._reusable(state):
-            return self._last.smdp
-        smdp = self.construct(state)
-        self.solve(smdp)
-        self._last = SolvedSMDP(self._stamp(), smdp)
-        return smdp
-
-    def _reusable(self, state: tuple[int, ...]) -> bool:
-        last = self._last
-        return last is not None and last.stamp == self._stamp() and not last.smdp.frontier and state in last.smdp.index
-
-    def policy_from(self, state: tuple[int, ...], query: bool = False) -> dict[tuple[int, ...], int]:
+    def policy_from(self, state: State, store: Store) -> dict[State, int]:
         """Greedy child in every expanded state of the SMDP constructed from ``state``."""
-        smdp = self._solved(state, query)
-        order = list(smdp.index)
-        return {order[s_idx]: child for s_idx, child in smdp.greedy().items()}
+        solved = self.solved(state, store)
+        order = list(solved.smdp.index)
+        return {order[s_idx]: child for s_idx, child in solved.greedy().items()}
 
-    def best_child(self, state: tuple[int, ...], query: bool = False) -> int | None:
+    def best_child(self, state: State, store: Callable[[], Store]) -> int | None:
         """Index of the child to run from ``state``: a unique applicable child directly,
-        otherwise the greedy action of the SMDP constructed from ``state``."""
+        otherwise the greedy action of the SMDP constructed from ``state`` through ``store()``
+        (obtained only then)."""
         candidates = np.flatnonzero(self.masks(state)[0])
         if len(candidates) == 0:
             return None
         if len(candidates) == 1:
             return int(candidates[0])
-        smdp = self._solved(state, query)
-        return smdp.greedy_at(smdp.index[state])
+        solved = self.solved(state, store())
+        return solved.greedy_at(solved.smdp.index[state])
 
-    def choose(self, state: tuple[int, ...]) -> str | None:
+    def choose(self, state: State) -> str | None:
         """The child task to run next from the real ``state`` (``None``: none can start), as
-        the learner's mode says (:data:`SELECTION_MODES`)."""
-        i = SELECTION_MODES[self.core.task_selection].choose(self, state)
+        this parent's selector says (Algorithm 1, line 19)."""
+        i = self.selector.choose(self, state)
         return None if i is None else self.names[i]
 
-    def query_choice(self, state: tuple[int, ...]) -> str | None:
+    def query_choice(self, state: State) -> str | None:
         """The child :meth:`choose` would run from ``state`` as the model stands, without
-        changing the learner (``predict``): the mode's query, which draws nothing."""
-        i = SELECTION_MODES[self.core.task_selection].query(self, state)
+        changing the learner (``predict``): the selector's query, which draws nothing."""
+        i = self.selector.query(self, state)
         return None if i is None else self.names[i]
 
-    def applicable_children(self, state: tuple[int, ...]) -> np.ndarray:
-        """Indices of the children that can start in ``state``."""
-        return np.flatnonzero(self.masks(state)[0])
 
-    def random_child(self, state: tuple[int, ...]) -> int | None:
-        """``"random"``: uniform among the applicable children (the learner's generator)."""
-        candidates = self.applicable_children(state)
-        return None if len(candidates) == 0 else int(self.core.rng.choice(candidates))
+class ExecutedOutcomes:
+    """SMDP-RMAX's outcomes as ConstructSMDP reads them: each (state, child) pair's real
+    executions, unknown (worth ``v_max``) below ``smdp_m`` of them. Nothing is simulated."""
 
-    def first_applicable(self, state: tuple[int, ...]) -> int | None:
-        """The first applicable child: ``"random"``'s answer to a query, which draws nothing."""
-        candidates = self.applicable_children(state)
-        return None if len(candidates) == 0 else int(candidates[0])
+    def __init__(self, selection: ExecutedTaskSelection, store: Store) -> None:
+        self.selection = selection
+        self.store = store
 
-    def only_applicable(self, state: tuple[int, ...]) -> int | None:
-        """``"input_sets"``: the one child whose input set holds (and goal does not); two are an error."""
-        candidates = self.applicable_children(state)
-        if len(candidates) > 1:
-            names = self.core.hierarchy.feature_names
-            raise ValueError(
-                f"tasks {[self.names[i] for i in candidates]} can all start in state {dict(zip(names, state))}; "
-                f"selection by input sets needs exactly one (make the input sets disjoint)"
-            )
-        return None if len(candidates) == 0 else int(candidates[0])
+    def __call__(self, state: State, i: int, simulate: bool = True) -> Row:
+        """The :class:`Row` of (``state``, child ``i``) (always available: nothing to simulate)."""
+        result, _, _ = self.outcome(state, i, simulate)
+        if not result.success:
+            return Row(False, self.selection.core.v_max, [], _NO_WEIGHTS, False)
+        mean, targets, weights = result.backup_terms(self.selection.core.gamma)
+        return Row(True, mean, targets, weights, False)
 
-    def ordered_child(self, state: tuple[int, ...]) -> int | None:
-        """``"fixed_order"``: :meth:`first_in_order` as an index."""
-        name = self.first_in_order(state)
-        return None if name is None else self.names.index(name)
-
-    def first_in_order(self, state: tuple[int, ...]) -> str | None:
-        """``"fixed_order"``: the first applicable child in the root's ``task_order`` (a list
-        of names, or a callable ``state dict -> name``); composite tasks use their children's order."""
-        applicable = self.masks(state)[0]
-        order = self.core.task_order if self.parent == "root" else None
-        if callable(order):
-            features = self.core.hierarchy.feature_names
-            name = order(dict(zip(features, state)))
-            if name is None:
-                return None
-            if name not in self.names or not applicable[self.names.index(name)]:
-                raise ValueError(
-                    f"task_order chose {name!r} in state {dict(zip(features, state))}, but it is not an applicable "
-                    f"child of {self.parent!r} there (applicable: {[n for n, ok in zip(self.names, applicable) if ok]})"
-                )
-            return name
-        for name in order if order is not None else self.names:
-            if name not in self.names:
-                raise ValueError(f"task_order names {name!r}, which is not a child of {self.parent!r} ({self.names})")
-            if applicable[self.names.index(name)]:
-                return name
-        return None
-
-
-class SelectionMode(NamedTuple):
-    """One task-selection mode (``CSRL(task_selection=...)``): how a parent picks its child
-    while learning and in a query, and what else depends on the mode. A new mode is one
-    entry of :data:`SELECTION_MODES` (its functions take the parent's :class:`TaskSelection`
-    and a state, and return a child index or ``None``)."""
-
-    doc: str  # what the mode does, one line (the docs' list is checked against these)
-    choose: Callable[[TaskSelection, tuple[int, ...]], int | None]  # while learning (Alg. 1, line 19)
-    query: Callable[[TaskSelection, tuple[int, ...]], int | None]  # predict: draws nothing, changes nothing
-    deployed: str  # the mode of the deployment policy (predict(deterministic=True))
-    selection: type[TaskSelection]  # the parent's selection class
-    draws: bool = False  # acting draws from the learner's generator
-    needs_leaf_roots: bool = False  # the root's children must be leaf tasks
+    def outcome(self, state: State, i: int, simulate: bool) -> tuple[TaskOutcome, None, bool]:
+        """(the executions' outcome of child ``i`` from ``state``, ``None``: full states, False)."""
+        key = (state, i)
+        hit = self.store.get(key)
+        if hit is not None:
+            return hit, None, False
+        runs = self.selection._records.get(key, [])
+        if len(runs) < self.selection.core.smdp_m:
+            return _UNKNOWN, None, False
+        result = TaskOutcome(
+            True,
+            np.asarray([r[0] for r in runs], dtype=np.int64),
+            np.asarray([r[1] for r in runs], dtype=np.int64),
+            np.asarray([r[2] for r in runs], dtype=np.float64),
+            np.asarray([r[3] for r in runs], dtype=bool),
+        )
+        self.store.put(key, result)  # a function of the frozen records alone
+        return result, None, False
 
 
 class ExecutedTaskSelection(TaskSelection):
@@ -764,14 +866,15 @@ class ExecutedTaskSelection(TaskSelection):
     later executions are not counted, which also bounds the memory per pair.
     """
 
-    def __init__(self, core: Learner, parent: str) -> None:
-        super().__init__(core, parent)
-        self._records: dict[tuple[tuple[int, ...], int], list[tuple[tuple[int, ...], int, float, bool]]] = {}
-        self._executed: dict[tuple[tuple[int, ...], int], TaskOutcome] = {}  # outcomes of known pairs
-        self.executions = 0
-        self.record_version = 0
+    outcomes_class = ExecutedOutcomes
+    refresh = False  # outcomes change only when an execution is recorded
 
-    def record(self, state: tuple[int, ...], child: str, ret: float, duration: int, end: tuple[int, ...], ended: bool) -> None:
+    def __init__(self, core: Learner, parent: str, selector: Selector | None = None) -> None:
+        super().__init__(core, parent, selector)
+        self._records: dict[Key, list[tuple[State, int, float, bool]]] = {}
+        self.executions = 0
+
+    def record(self, state: State, child: str, ret: float, duration: int, end: State, ended: bool) -> None:
         """Count one real execution of ``child`` from ``state``."""
         i = self.names.index(child)
         runs = self._records.setdefault((state, i), [])
@@ -779,44 +882,9 @@ class ExecutedTaskSelection(TaskSelection):
         if len(runs) >= self.core.smdp_m:
             return  # known: frozen
         runs.append((end, int(duration), float(ret), bool(ended)))
-        self.record_version += 1
-        self._executed.pop((state, i), None)
+        self.cache.forget((state, i))
 
-    def projection(self, i: int) -> None:
-        """Executions are recorded on full states: no projection."""
-        return None  # executions are recorded on full states
-
-    def _is_cached(self, store: OutcomeCache | QueryOutcomes, state: tuple[int, ...], i: int) -> bool:
-        return True  # nothing to simulate
-
-    def _pending(self) -> tuple[str | None, CacheStamp]:
-        return None, self._stamp_checked  # outcomes change only when an execution is recorded
-
-    def _query_key(self, pending: str | None) -> tuple:
-        return (self.record_version,)
-
-    def _stamp(self) -> tuple[int, ...]:
-        return (self.record_version,)
-
-    def _simulated(self, state: tuple[int, ...], i: int, query: bool = False) -> tuple[TaskOutcome, None]:
-        """The executions' outcome of child ``i`` from ``state`` (unknown below ``smdp_m``)."""
-        hit = self._executed.get((state, i))
-        if hit is not None:
-            return hit, None
-        runs = self._records.get((state, i), [])
-        if len(runs) < self.core.smdp_m:
-            return _UNKNOWN, None
-        result = TaskOutcome(
-            True,
-            np.asarray([r[0] for r in runs], dtype=np.int64),
-            np.asarray([r[1] for r in runs], dtype=np.int64),
-            np.asarray([r[2] for r in runs], dtype=np.float64),
-            np.asarray([r[3] for r in runs], dtype=bool),
-        )
-        self._executed[(state, i)] = result  # a function of the frozen records alone
-        return result, None
-
-    def simulate(self, state: tuple[int, ...], seed: int, query: bool = False) -> TaskOutcome:
+    def simulate(self, state: State, seed: int, store: Store) -> TaskOutcome:
         """Never called: a composite child's outcome is recorded from executions, not simulated."""
         raise NotImplementedError  # never called: a composite child's outcome is recorded, not simulated
 
@@ -842,38 +910,135 @@ class ExecutedTaskSelection(TaskSelection):
         check_saved(f"smdp.{self.parent}.ret", arrays["ret"])
         check_saved(f"smdp.{self.parent}.child", arrays["child"], 0, len(self.names) - 1, integer=True)
         self._records.clear()
-        self._executed.clear()
         for start, i, end, dur, ret, ended in zip(
             arrays["start"].tolist(), arrays["child"].tolist(), arrays["end"].tolist(),
             arrays["duration"].tolist(), arrays["ret"].tolist(), arrays["ended"].tolist(),
         ):
             self._records.setdefault((tuple(start), i), []).append((tuple(end), dur, ret, bool(ended)))
         self.executions = int(np.asarray(arrays["executions"]).reshape(-1)[0])
-        self.record_version += 1
+        self.cache.forget()
 
 
-SELECTION_MODES: dict[str, SelectionMode] = {
-    "simulation": SelectionMode(
+# -- one selector per task-selection mode ----------------------------------------------------------
+
+
+class Selector:
+    """One task-selection mode (``CSRL(task_selection=...)``): how a parent picks its child
+    while learning (:meth:`choose`, Algorithm 1 line 19) and in a query (:meth:`query`, for
+    ``predict``: draws nothing, changes nothing), and what else depends on the mode. The core
+    builds its parents' selections with the mode's ``selection`` class, once."""
+
+    doc = ""  # what the mode does, one line (the docs' list is checked against these)
+    deployed = "simulation"  # the mode of the deployment policy (predict(deterministic=True))
+    selection: type[TaskSelection] = TaskSelection  # the parent's selection class
+    draws = False  # acting draws from the learner's generator
+    needs_leaf_roots = False  # the root's children must be leaf tasks
+
+    def choose(self, sel: TaskSelection, state: State) -> int | None:
+        """The child index to run from the real ``state`` (``None``: none can start)."""
+        raise NotImplementedError
+
+    def query(self, sel: TaskSelection, state: State) -> int | None:
+        """The child index :meth:`choose` would pick, as a pure query (default: the same)."""
+        return self.choose(sel, state)
+
+    def task_ended(self, sel: TaskSelection, start: State, child: str, ret: float, duration: int, end: Sequence[int], ended: bool) -> None:
+        """A real execution of ``child`` from ``start`` ended in ``end`` (only SMDP-RMAX learns from it)."""
+
+
+class SimulatedSelector(Selector):
+    """The greedy child of the task-selection SMDP (a unique applicable child directly)."""
+
+    doc = (
         "the task-selection SMDP of Algorithms 2 and 3, its parameters simulated on the learned task models "
-        "(a unique applicable task is taken directly)",
-        lambda sel, s: sel.best_child(s), lambda sel, s: sel.best_child(s, query=True), "simulation", TaskSelection,
-    ),
-    "smdp_rmax": SelectionMode(
-        "SMDP-RMAX: the task-selection SMDP learned from real task executions (Brunskill & Li 2014)",
-        lambda sel, s: sel.best_child(s), lambda sel, s: sel.best_child(s, query=True), "simulation", ExecutedTaskSelection,
-    ),
-    "random": SelectionMode(
-        "uniform among the applicable tasks (the paper's Random baselines)",
-        TaskSelection.random_child, TaskSelection.first_applicable, "simulation", TaskSelection, draws=True,
-    ),
-    "fixed_order": SelectionMode(
-        "the first applicable task in task_order (a list of root tasks, or a callable state dict -> name)",
-        TaskSelection.ordered_child, TaskSelection.ordered_child, "fixed_order", TaskSelection,
-    ),
-    "input_sets": SelectionMode(
-        "the one task whose input set holds (overlapping input sets are refused)",
-        TaskSelection.only_applicable, TaskSelection.only_applicable, "input_sets", TaskSelection, needs_leaf_roots=True,
-    ),
+        "(a unique applicable task is taken directly)"
+    )
+
+    def choose(self, sel: TaskSelection, state: State) -> int | None:
+        return sel.best_child(state, sel.learner_store)
+
+    def query(self, sel: TaskSelection, state: State) -> int | None:
+        return sel.best_child(state, sel.query_store)
+
+
+class ExecutedSelector(SimulatedSelector):
+    """SMDP-RMAX: the same greedy choice, the SMDP learned from the executions it records."""
+
+    doc = "SMDP-RMAX: the task-selection SMDP learned from real task executions (Brunskill & Li 2014)"
+    selection = ExecutedTaskSelection
+
+    def task_ended(self, sel: TaskSelection, start: State, child: str, ret: float, duration: int, end: Sequence[int], ended: bool) -> None:
+        sel.record(start, child, ret, duration, tuple(int(v) for v in end), ended)
+
+
+class RandomSelector(Selector):
+    """Uniform among the applicable children (the learner's generator); a query takes the first."""
+
+    doc = "uniform among the applicable tasks (the paper's Random baselines)"
+    draws = True
+
+    def choose(self, sel: TaskSelection, state: State) -> int | None:
+        candidates = sel.applicable_children(state)
+        return None if len(candidates) == 0 else int(sel.core.rng.choice(candidates))
+
+    def query(self, sel: TaskSelection, state: State) -> int | None:
+        candidates = sel.applicable_children(state)
+        return None if len(candidates) == 0 else int(candidates[0])
+
+
+class FixedOrderSelector(Selector):
+    """The first applicable child in the root's ``task_order`` (a list of names, or a callable
+    ``state dict -> name``); composite tasks use their children's order."""
+
+    doc = "the first applicable task in task_order (a list of root tasks, or a callable state dict -> name)"
+    deployed = "fixed_order"
+
+    def choose(self, sel: TaskSelection, state: State) -> int | None:
+        applicable = sel.masks(state)[0]
+        order = sel.core.task_order if sel.parent == "root" else None
+        if callable(order):
+            features = sel.core.hierarchy.feature_names
+            name = order(dict(zip(features, state)))
+            if name is None:
+                return None
+            if name not in sel.names or not applicable[sel.names.index(name)]:
+                raise ValueError(
+                    f"task_order chose {name!r} in state {dict(zip(features, state))}, but it is not an applicable "
+                    f"child of {sel.parent!r} there (applicable: {[n for n, ok in zip(sel.names, applicable) if ok]})"
+                )
+            return sel.names.index(name)
+        for name in order if order is not None else sel.names:
+            if name not in sel.names:
+                raise ValueError(f"task_order names {name!r}, which is not a child of {sel.parent!r} ({sel.names})")
+            if applicable[sel.names.index(name)]:
+                return sel.names.index(name)
+        return None
+
+
+class InputSetsSelector(Selector):
+    """The one child whose input set holds (and goal does not); two are an error."""
+
+    doc = "the one task whose input set holds (overlapping input sets are refused)"
+    deployed = "input_sets"
+    needs_leaf_roots = True
+
+    def choose(self, sel: TaskSelection, state: State) -> int | None:
+        candidates = sel.applicable_children(state)
+        if len(candidates) > 1:
+            names = sel.core.hierarchy.feature_names
+            raise ValueError(
+                f"tasks {[sel.names[i] for i in candidates]} can all start in state {dict(zip(names, state))}; "
+                f"selection by input sets needs exactly one (make the input sets disjoint)"
+            )
+        return None if len(candidates) == 0 else int(candidates[0])
+
+
+SELECTION_MODES: dict[str, Selector] = {
+    "simulation": SimulatedSelector(),
+    "smdp_rmax": ExecutedSelector(),
+    "random": RandomSelector(),
+    "fixed_order": FixedOrderSelector(),
+    "input_sets": InputSetsSelector(),
 }
 """Every task-selection mode, by name: the one place a mode is defined (``TASK_SELECTIONS``,
 the deployment policy's modes and the acting generator's use are read from it)."""

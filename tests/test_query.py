@@ -103,7 +103,7 @@ def test_queries_leave_the_learner_as_it_was():
     before = learned_state(model)
     watch = [(ex.watch_leaf, ex.watch_step, ex.watch_changes, list(ex.stack)) for ex in core.executions]
     rng_state = core.rng.bit_generator.state
-    simulations = {name: (sel.simulations, len(sel._outcomes), len(sel._values)) for name, sel in core.selections.items()}
+    cached = {name: (sel.simulations, sel.constructions, len(sel.cache), dict(sel.cache.values), sel.cache.drops) for name, sel in core.selections.items()}
     pending = {name: node.dirty for name, node in core.nodes.items()}
     figures = core.stats()  # what TensorBoard shows as training work (csrl/...)
     for deterministic in (True, False):
@@ -113,7 +113,7 @@ def test_queries_leave_the_learner_as_it_was():
         np.testing.assert_array_equal(value, before[key], err_msg=key)
     assert [(ex.watch_leaf, ex.watch_step, ex.watch_changes, list(ex.stack)) for ex in core.executions] == watch
     assert core.rng.bit_generator.state == rng_state
-    assert {name: (sel.simulations, len(sel._outcomes), len(sel._values)) for name, sel in core.selections.items()} == simulations
+    assert {name: (sel.simulations, sel.constructions, len(sel.cache), dict(sel.cache.values), sel.cache.drops) for name, sel in core.selections.items()} == cached
     assert {name: node.dirty for name, node in core.nodes.items()} == pending
     assert core.stats() == figures  # evaluation is not counted as training work
 

@@ -57,7 +57,7 @@ def test_a_fictitious_state_fails_the_simulation_and_is_chosen():
     selection = core.selections["root"]
     outcome = selection.outcome((23, 5, 0, 2), 0)
     assert not outcome.success  # nothing is known: the first step reaches a fictitious state
-    values = selection.solve(selection.construct((23, 5, 0, 2)))
+    values = selection.solved((23, 5, 0, 2)).values
     assert values[0] == pytest.approx(core.v_max)  # R = Rmax with P(s|s) = 1: worth v_max
 
 
@@ -142,18 +142,18 @@ def test_simulation_cache_is_bounded_and_invalidated():
     for _ in range(400):
         state = (int(rng.integers(100)), int(rng.integers(8)), 0, int(rng.integers(8)))
         selection.outcome(state, 0)
-        assert len(selection._outcomes) <= 51
-    version, cached = core.model.structure_version, len(selection._outcomes)
+        assert len(selection.cache) <= 51
+    version, cached = core.model.structure_version, len(selection.cache)
     north = int(NEXT_CELL[0, 0])
     core.model.observe([0, 0, 0, 0], 0, -1.0, [north, 0, 0, 0], False)  # the same outcome again: no change
     assert core.model.structure_version == version
     selection.outcome((0, 0, 0, 0), 0)
-    assert len(selection._outcomes) == cached + 1  # the cache survived
+    assert len(selection.cache) == cached + 1  # the cache survived
     core.model.observe([0, 0, 0, 0], 0, -1.0, [0, 0, 0, 0], False)  # a new outcome only re-weights
     assert core.model.structure_version == version
     core.steps += core.smdp_refresh  # ... which the periodic refresh catches
     selection.outcome((0, 0, 0, 0), 0)
-    assert len(selection._outcomes) == 1  # stale simulations were dropped
+    assert len(selection.cache) == 1  # stale simulations were dropped
     fresh = CSRLCore(pickup_place_hierarchy(), m=1, gamma=GAMMA, r_max=20.0, seed=0)
     before = fresh.model.structure_version
     fresh.model.observe([0, 0, 0, 0], 0, -1.0, [north, 0, 0, 0], False)  # pairs became known

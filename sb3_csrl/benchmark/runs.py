@@ -167,7 +167,7 @@ class MemorySampler(BaseCallback):
     def _on_step(self) -> bool:
         if crossed(self, self.every):
             core = self.model.core
-            cached = sum(len(sel._outcomes) for sel in core.selections.values())
+            cached = sum(len(sel.cache) for sel in core.selections.values())
             self.rows.append([self.num_timesteps, self.model._episode_num, core.model.known_fraction(), resident_mb(), cached])
         return True
 
