@@ -330,6 +330,7 @@ class OutcomeCache:
         self._overlay: QueryOverlay | None = None  # the query path's (never read by the learner)
 
     def __len__(self) -> int:
+        """How many outcomes are cached."""
         return len(self.entries)
 
     def outcome(self, key: Key) -> TaskOutcome | None:
