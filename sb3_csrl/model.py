@@ -487,6 +487,14 @@ class FactoredModel:
         self.sources_version += 1
         self.changes = {key: n + 1 for key, n in self.changes.items()}
 
+    @property
+    def epoch(self) -> tuple[int, int, int, int]:
+        """What simulated outcomes of this model depend on: the one stamp task selection's cache
+        checks (:class:`sb3_csrl.smdp.OutcomeCache` says what each change drops). Counts of
+        rows that became known, of known rows re-weighted, of parent-subset switches, and the
+        nodes' thresholds summed (one more per raise)."""
+        return (self.structure_version, self.reweights, self.sources_version, sum(node.m_local for node in self.subscribers))
+
 
 class NodeModel:
     """The learned model of one node over its features, and its value function.
