@@ -222,6 +222,7 @@ class FactoredModel:
         self.sources: dict[tuple[int, int], FactorSource] = {key: self._source(key) for key in self.transitions}
         self.sources_version = 0  # bumped when a factor switched to another parent subset
         self.subscribers: list[NodeModel] = []
+        self._reward_readers: list[list[NodeModel]] | None = None  # per action: the subscribers that have it
         self.max_threshold = m  # the highest per-node threshold (NodeModel.raise_threshold)
         self.version = 0  # bumped whenever a known row changed
         self.structure_version = 0  # bumped when a row became known
@@ -331,7 +332,7 @@ class FactoredModel:
         self.structure_version += structural or raised
         self.reweights += bool(flags & CHANGED) and not structural
         if key is None:
-            for node in self.subscribers:
+            for node in self._reward_readers_of(action):
                 node.reward_changed(action, parent)
         else:
             self.changes[key] += 1
@@ -414,12 +415,24 @@ class FactoredModel:
         :meth:`NodeModel.raise_threshold`): the pair became known there."""
         return self.max_threshold > self.m and any(node.m_local == count for node in nodes)
 
+    def subscribe(self, node: NodeModel) -> None:
+        """Forward reward changes to ``node`` (its factors' readers it adds itself)."""
+        self.subscribers.append(node)
+        self._reward_readers = None
+
     def unsubscribe(self, node: NodeModel) -> None:
         """Stop forwarding count changes to ``node``."""
         self.subscribers.remove(node)
+        self._reward_readers = None
         for readers in self._readers.values():
             if node in readers:
                 readers.remove(node)
+
+    def _reward_readers_of(self, action: int) -> list[NodeModel]:
+        """The nodes that have ``action`` (a change of its reward row reaches only them)."""
+        if self._reward_readers is None:
+            self._reward_readers = [[n for n in self.subscribers if a in n.action_slot] for a in range(self.hierarchy.n_actions)]
+        return self._reward_readers[action]
 
     def known_fraction(self) -> float:
         """Fraction of parent-action pairs (the sample-complexity term) that are known (a
@@ -616,8 +629,7 @@ class NodeModel:
         self.known = np.zeros((S, A), dtype=bool)
         self.values = np.where(self.terminal, self.goal_value, v_max)
         self.reach = np.where(self.terminal, 1.0, self.reach_unknown)  # E[gamma^T] of reaching the goal
-        self._pending: list[list[np.ndarray]] = [[] for _ in self.actions]  # per local action: rows to re-assemble
-        self._has_dirty = False
+        self._clear_pending()
         # (factor key or "reward", local action) -> (source, states sorted by parent value, those values)
         self._inverse: dict[tuple[Any, int], tuple[Any, np.ndarray, np.ndarray]] = {}
         # id of a parent-value array read as it is -> (it, its sorting): the uses that read one
@@ -636,7 +648,7 @@ class NodeModel:
                 self._uses.setdefault(key, []).append((j, index))
         for key in self._uses:
             model._readers.setdefault(key, []).append(self)
-        model.subscribers.append(self)
+        model.subscribe(self)
 
     # -- indexing ------------------------------------------------------------------------
 
@@ -666,7 +678,7 @@ class NodeModel:
         the node rows that read it (the default-action model is shared: several actions)."""
         source = self.model.sources[key]
         for j, index in self._uses.get(key, ()):
-            self._mark(j, self._rows_reading((key, j), source, index, parent))
+            self._mark_value(j, (key, j), source, index, parent)
 
     def factor_replaced(self, key: tuple[int, int]) -> None:
         """Planning reads another parent subset for ``key``: mark every row that reads it."""
@@ -677,13 +689,13 @@ class NodeModel:
         """A reward row changed: mark the node rows of that action that read it."""
         j = self.action_slot.get(action)
         if j is not None:
-            self._mark(j, self._rows_reading(("reward", j), None, self.reward_index[j], parent))
+            self._mark_value(j, ("reward", j), None, self.reward_index[j], parent)
 
-    def _rows_reading(self, use: tuple[Any, int], source: Any, index: np.ndarray, parent: int) -> np.ndarray:
-        """The node states (ascending) whose parent value, ``index`` as ``source`` projects it, is
-        ``parent``: an inverted index built once per source (the states sorted by their value,
-        and where each value's run starts), so marking costs the rows marked, not a scan of
-        every state (MiniGrid's nodes have millions)."""
+    def _inverse_of(self, use: tuple[Any, int], source: Any, index: np.ndarray) -> tuple[Any, np.ndarray, np.ndarray]:
+        """``(source, order, starts)``: the node states sorted by their parent value (``index``
+        as ``source`` projects it; stable, so ascending within a value) and where each value's
+        run starts, built once per source, so that marking costs the rows marked, not a scan
+        of every state (MiniGrid's nodes have millions)."""
         entry = self._inverse.get(use)
         if entry is None or entry[0] is not source:
             values = index if source is None else source.project(index)
@@ -696,10 +708,17 @@ class NodeModel:
                 if values is index:  # a projection is a new array each time: only the index itself is shared
                     self._sorted[id(index)] = (index, order, starts)
             entry = self._inverse[use] = (source, order, starts)
-        starts = entry[2]
-        if parent + 1 >= len(starts):
-            return entry[1][:0]  # no state of the node has that value
-        return entry[1][starts[parent] : starts[parent + 1]]
+        return entry
+
+    def _mark_value(self, j: int, use: tuple[Any, int], source: Any, index: np.ndarray, parent: int) -> None:
+        """Mark the states (local action ``j``) whose parent value under ``use`` is ``parent``:
+        kept as the pair, resolved into states at the next plan, so that a row changing again
+        and again before it costs nothing more."""
+        starts = self._inverse_of(use, source, index)[2]
+        if parent + 1 < len(starts) and starts[parent + 1] > starts[parent]:
+            self.marks += 1
+            self._pending_values[j].add((use, parent))
+            self._has_dirty = True
 
     def _mark(self, j: int, states: np.ndarray) -> None:
         if len(states):
@@ -712,8 +731,16 @@ class NodeModel:
 
     def _pending_states(self, j: int) -> np.ndarray:
         """The states marked for local action ``j``, ascending, each once."""
-        rows = self._pending[j]
+        rows = list(self._pending[j])
+        for use, parent in self._pending_values[j]:
+            _, order, starts = self._inverse[use]
+            rows.append(order[starts[parent] : starts[parent + 1]])
         return rows[0] if len(rows) == 1 else np.unique(np.concatenate(rows)) if rows else np.empty(0, dtype=np.int64)
+
+    def _clear_pending(self) -> None:
+        self._pending = [[] for _ in self.actions]  # per local action: state arrays to re-assemble
+        self._pending_values = [set() for _ in self.actions]  # and (use, parent value) pairs whose states are
+        self._has_dirty = False
 
     @property
     def dirty(self) -> bool:
@@ -846,8 +873,7 @@ class NodeModel:
             if len(states):
                 self._assemble(j, states)
                 seeds.append(states)
-        self._pending = [[] for _ in self.actions]
-        self._has_dirty = False
+        self._clear_pending()
         self._planned_copy = None
         if seeds:
             self._solve(np.concatenate(seeds))
@@ -860,8 +886,7 @@ class NodeModel:
         everything = np.arange(self.n_states, dtype=np.int64)
         for j in range(len(self.actions)):
             self._assemble(j, everything)
-        self._pending = [[] for _ in self.actions]
-        self._has_dirty = False
+        self._clear_pending()
         self._planned_copy = None
         self._solve(everything)
         self.version += 1
@@ -907,6 +932,7 @@ class NodeModel:
         for name in ("nxt", "prob", "reward", "known", "values", "reach"):
             setattr(view, name, getattr(self, name).copy())
         view._pending = [list(rows) for rows in self._pending]
+        view._pending_values = [set(values) for values in self._pending_values]
         view.links = planning.Predecessors(*(array.copy() for array in self.links))
         view._planned_copy = None
         view.plan()
