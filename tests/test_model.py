@@ -828,8 +828,8 @@ def test_actions_with_the_same_parents_share_one_parent_index_and_one_sort():
     node = NodeModel(FactoredModel(h, 1), "T", GAMMA, V_MAX)
     arrays = [index for per_comp in node.parent_index for _, index in per_comp] + list(node.reward_index)
     assert all(index is arrays[0] for index in arrays), "one array for the one parent set {x, y}"
-    for j in range(len(node.actions)):
-        node._mark(j, node._rows_reading(("reward", j), None, node.reward_index[j], 4))
+    for a in range(len(node.actions)):
+        node.reward_changed(a, 4)  # the reward row of parent value 4 changed
     rows = node.pending_rows()
     assert rows.tolist() == [[0, 4], [1, 4]]  # the one state whose parents {x, y} read 4, for each action
     assert len(node._sorted) == 1  # one sort served both actions
