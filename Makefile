@@ -11,7 +11,7 @@ BIN := $(VENV)/bin
 #   make demo TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 TORCH_INDEX_URL ?=
 
-.PHONY: demo test test-all docs benchmark bench-speed clean
+.PHONY: demo test test-all docs benchmark bench-speed bench-speed-check clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,11 @@ benchmark: $(VENV)/.installed
 # CSRL's learn against stepping the env with random actions (make_vec_env), CPU time per step
 bench-speed: $(VENV)/.installed
 	$(BIN)/python -m sb3_csrl.benchmark.speed
+
+# CI's guard: the median ratio of two seeds at most MAX_SPEED_RATIO (measured in one run: see the README)
+MAX_SPEED_RATIO ?= 6.0
+bench-speed-check: $(VENV)/.installed
+	$(BIN)/python -m sb3_csrl.benchmark.speed --seeds 1,2 --max-ratio $(MAX_SPEED_RATIO)
 
 clean:
 	rm -rf $(VENV) runs results .pytest_cache *.egg-info docs/_build docs/_generated

@@ -388,3 +388,15 @@ def _deep_specs(monkeypatch, n_envs):
     monkeypatch.setattr(suites_module, "_ENV_INFO", {})
     monkeypatch.setattr(suite, "info", lambda env: EnvInfo(env.label, 0.0, 0.0))
     return suite.specs(1, None, None, list(suite.algorithms), n_envs=n_envs)
+
+
+def test_speed_command_prints_the_ratio_and_fails_above_max_ratio(capsys):
+    """``python -m sb3_csrl.benchmark.speed``: a row per seed with the floor, CSRL's cost and
+    their ratio; ``--max-ratio`` turns the median into CI's pass or fail."""
+    from sb3_csrl.benchmark import speed
+
+    assert speed.main(["--steps", "400", "--seeds", "1", "--max-ratio", "1000"]) == 0
+    out = capsys.readouterr().out
+    assert "median ratio" in out and "floor us/step" in out
+    assert speed.main(["--steps", "400", "--seeds", "1", "--max-ratio", "0.001"]) == 1  # no learner is that fast
+    assert "above --max-ratio" in capsys.readouterr().out

@@ -1,11 +1,14 @@
 """CSRL's own cost per step, against the cost of stepping the env: ``make bench-speed``.
 
-``python -m sb3_csrl.benchmark.speed [--steps 30000] [--seeds 1,2,3] [--env CSRL/PickupPlace-v0]``
+``python -m sb3_csrl.benchmark.speed [--steps 30000] [--seeds 1,2,3] [--env CSRL/PickupPlace-v0] [--max-ratio R]``
 
 For each seed, in one process, alternating: the CPU time of ``steps`` random actions through
 SB3's ``make_vec_env`` (the floor: what any SB3 algorithm pays to step the env) and of
 ``CSRL(env, seed).learn(steps)``. Prints microseconds per step and their ratio. The ratio
 is the figure to compare across commits and machines; absolute times vary with the load.
+A short run first compiles the kernels (numba caches them per checkout), so that no row
+pays for compiling. With ``--max-ratio`` the command fails (exit 1) when the median ratio is
+above it: CI's guard against a slowdown nobody measured (``make bench-speed-check``).
 """
 
 from __future__ import annotations
@@ -48,7 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=30_000)
     parser.add_argument("--seeds", default="1,2,3", help="comma-separated seeds, one row each")
     parser.add_argument("--env", default="CSRL/PickupPlace-v0")
+    parser.add_argument("--max-ratio", type=float, default=None, help="fail (exit 1) when the median ratio is above this")
     args = parser.parse_args(argv)
+    learn_per_step(args.env, 2_000, 0)  # compile the kernels (cached per checkout) before anything is timed
     print(f"{args.env}, {args.steps} steps per row, CPU time")
     print(f"  {'seed':>4} {'floor us/step':>14} {'CSRL us/step':>13} {'ratio':>6} {'episodes':>9}")
     ratios = []
@@ -57,7 +62,11 @@ def main(argv: list[str] | None = None) -> int:
         learn, episodes = learn_per_step(args.env, args.steps, seed)
         ratios.append(learn / floor)
         print(f"  {seed:>4} {floor * 1e6:>14.1f} {learn * 1e6:>13.1f} {learn / floor:>6.2f} {episodes:>9}", flush=True)
-    print(f"  median ratio {np.median(ratios):.2f}")
+    median = float(np.median(ratios))
+    print(f"  median ratio {median:.2f}")
+    if args.max_ratio is not None and median > args.max_ratio:
+        print(f"  the median ratio {median:.2f} is above --max-ratio {args.max_ratio}: CSRL's learn got slower against the env's own cost")
+        return 1
     return 0
 
 
