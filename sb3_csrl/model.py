@@ -555,46 +555,8 @@ class NodeModel:
         )
         digits = self._digits(np.arange(self.n_states, dtype=np.int64))  # feature -> values column
         self.components = h.node_components(name)
-        shared: dict[tuple[int, ...], np.ndarray] = {}  # one array per parent set: MiniGrid's are all alike
-
-        def index_over(features: Sequence[int]) -> np.ndarray:
-            key = tuple(features)
-            if key not in shared:
-                shared[key] = self._index(digits, features)
-            return shared[key]
-
-        # For each local action and component: factor key, parent value of every state.
-        self.parent_index: list[list[tuple[tuple[int, int], np.ndarray]]] = []
-        for a in self.actions:
-            per_comp = []
-            for comp in self.components:
-                outside = set(h.parent(comp.index, int(a))) - set(self.features)
-                if outside:
-                    raise ValueError(
-                        f"under action {h.actions[a]!r}, feature(s) {[h.feature_names[f] for f in comp.features]} of node "
-                        f"{name!r} depend on {sorted(h.feature_names[f] for f in outside)}, which the node does not have: "
-                        f"the DBN's parents must lie inside each planned task's features (or plan globally)"
-                    )
-                key = (comp.index, h.factor_action(comp.index, int(a)))
-                per_comp.append((key, index_over(h.parent(comp.index, int(a)))))
-            self.parent_index.append(per_comp)
-        for a in self.actions:
-            outside = set(h.reward_parent(int(a))) - set(self.features)
-            if outside:
-                raise ValueError(
-                    f"the reward of action {h.actions[a]!r} depends on {sorted(h.feature_names[f] for f in outside)}, "
-                    f"which node {name!r} does not have"
-                )
-        self.reward_index = [index_over(h.reward_parent(int(a))) for a in self.actions]
-        # Contribution of each component value to the node state index.
-        self.component_offset = []
-        for comp in self.components:
-            comp_strides = mixed_radix(nvec, comp.features)
-            values = np.arange(h.domain_size(comp.features), dtype=np.int64)
-            offset = np.zeros_like(values)
-            for f, st in zip(comp.features, comp_strides):
-                offset += ((values // st) % nvec[f]) * self._stride_of[f]
-            self.component_offset.append(offset)
+        self._parent_indexes(h, digits)
+        self._component_offsets(h)
         # goal states are terminal: the root's goal (if the hierarchy gives one) or the task's
         goal = h.goal if name == "root" else getattr(h.node(name), "goal", None)
         self.has_goal = goal is not None  # a task without one runs until the episode ends
@@ -607,21 +569,8 @@ class NodeModel:
         self.goal_directed = bool(goal_directed and self.has_goal)
         self.slack, self.reach_slack = planning.goal_slacks(tol, gamma) if self.goal_directed else (planning.TIE, planning.TIE_REACH)
         self.reach_unknown = float(reach_unknown)
-        # the distinct parent-value arrays as rows of one array (the kernel's ``stack``), each
-        # use reading its row: the same memory, in one piece
-        arrays = list(shared.values())
-        self._stack = np.stack(arrays) if arrays else np.zeros((0, self.n_states), dtype=np.int64)
-        row_of = {id(array): u for u, array in enumerate(arrays)}
-        self._stack_use = np.array([[row_of[id(index)] for _, index in per_comp] for per_comp in self.parent_index], dtype=np.int64)
-        self._stack_use = self._stack_use.reshape(len(self.actions), len(self.components))
-        self._reward_use = np.array([row_of[id(index)] for index in self.reward_index], dtype=np.int64)
-        views = list(self._stack)  # one view a row: uses of one array stay one object (they share one sort)
-        self.parent_index = [[(key, views[row_of[id(index)]]) for key, index in per_comp] for per_comp in self.parent_index]
-        self.reward_index = [views[u] for u in self._reward_use.tolist()]
-        self._offsets = np.concatenate(self.component_offset) if self.component_offset else np.zeros(0, dtype=np.int64)
-        self._offset_start = np.cumsum([0] + [len(o) for o in self.component_offset[:-1]]).astype(np.int64)
         self._tables_for = -1  # the model's sources_version the kernel's table arrays were read for
-        del digits, shared, arrays
+        del digits
         S, A = self.n_states, len(self.actions)
         self.nxt = np.zeros((S, A, 1), dtype=np.int32)  # state indices: below MAX_NODE_STATES
         self.prob = np.zeros((S, A, 1), dtype=np.float64)
@@ -649,6 +598,60 @@ class NodeModel:
         for key in self._uses:
             model._readers.setdefault(key, []).append(self)
         model.subscribe(self)
+
+    def _parent_indexes(self, h: Hierarchy, digits: dict[int, np.ndarray]) -> None:
+        """For each local action and component the factor key and the parent value of every node
+        state (:attr:`parent_index`), and for each action that of its reward features
+        (:attr:`reward_index`). The distinct parent sets are the rows of one array (:attr:`_stack`,
+        what :func:`assemble_rows` reads; MiniGrid's are all alike), each use reading its row
+        through one view, so that the uses of one set share one sort (:meth:`_inverse_of`)."""
+        names = h.feature_names
+        sets: dict[tuple[int, ...], int] = {}  # parent set -> its row
+        uses = []
+        for a in self.actions:
+            per_comp = []
+            for comp in self.components:
+                outside = set(h.parent(comp.index, int(a))) - set(self.features)
+                if outside:
+                    raise ValueError(
+                        f"under action {h.actions[a]!r}, feature(s) {[names[f] for f in comp.features]} of node "
+                        f"{self.name!r} depend on {sorted(names[f] for f in outside)}, which the node does not have: "
+                        f"the DBN's parents must lie inside each planned task's features (or plan globally)"
+                    )
+                key = (comp.index, h.factor_action(comp.index, int(a)))
+                per_comp.append((key, sets.setdefault(tuple(h.parent(comp.index, int(a))), len(sets))))
+            uses.append(per_comp)
+        for a in self.actions:
+            outside = set(h.reward_parent(int(a))) - set(self.features)
+            if outside:
+                raise ValueError(
+                    f"the reward of action {h.actions[a]!r} depends on {sorted(names[f] for f in outside)}, "
+                    f"which node {self.name!r} does not have"
+                )
+        reward_rows = [sets.setdefault(tuple(h.reward_parent(int(a))), len(sets)) for a in self.actions]
+        self._stack = np.empty((len(sets), self.n_states), dtype=np.int64)
+        for features, u in sets.items():
+            self._stack[u] = self._index(digits, features)
+        views = list(self._stack)
+        self.parent_index: list[list[tuple[tuple[int, int], np.ndarray]]] = [[(key, views[u]) for key, u in per] for per in uses]
+        self._stack_use = np.array([[u for _, u in per] for per in uses], dtype=np.int64).reshape(len(self.actions), len(self.components))
+        self.reward_index = [views[u] for u in reward_rows]
+        self._reward_use = np.array(reward_rows, dtype=np.int64)
+
+    def _component_offsets(self, h: Hierarchy) -> None:
+        """What each value of each component adds to the node state index (its features'
+        digits times the node's strides), per component and as one array (:attr:`_offsets`,
+        component ``c``'s from ``_offset_start[c]``)."""
+        nvec = h.nvec
+        self.component_offset = []
+        for comp in self.components:
+            values = np.arange(h.domain_size(comp.features), dtype=np.int64)
+            offset = np.zeros_like(values)
+            for f, st in zip(comp.features, mixed_radix(nvec, comp.features)):
+                offset += ((values // st) % nvec[f]) * self._stride_of[f]
+            self.component_offset.append(offset)
+        self._offsets = np.concatenate(self.component_offset) if self.component_offset else np.zeros(0, dtype=np.int64)
+        self._offset_start = np.cumsum([0] + [len(o) for o in self.component_offset[:-1]]).astype(np.int64)
 
     # -- indexing ------------------------------------------------------------------------
 
