@@ -1,16 +1,21 @@
-"""Exact-model utilities for small deterministic environments over flat state indices.
+"""Exact-model utilities for small environments over flat state indices.
 
-An :class:`ExactModel` holds the full transition table of a deterministic environment so that
-tests and benchmarks can compute ground truth (optimal values, the exact return of a policy)
-with vectorized numpy instead of sampling episodes.
+An :class:`ExactModel` holds the full transition table of a deterministic environment, and a
+:class:`TabularMDP` the dense tables of a small stochastic one, so that tests and benchmarks can
+compute ground truth (optimal values, the exact return of a policy) instead of sampling
+episodes. Both index and solve with :mod:`sb3_csrl.tabular` (the indexer and the value
+iteration R-MAXQ uses).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Callable, Union
 
 import numpy as np
+
+from sb3_csrl import tabular
 
 #: A policy is either a table ``int[S]`` (action per flat state) or a callable mapping an
 #: ``int64[N, n_features]`` feature array to ``N`` actions.
@@ -58,18 +63,29 @@ class ExactModel:
         """Number of actions ``A``."""
         return self.next_state.shape[1]
 
+    @cached_property
+    def index(self) -> tabular.StateIndex:
+        """The flat indexer of the feature vectors (every feature, mixed radix, last fastest)."""
+        return tabular.StateIndex(self.nvec)
+
+    @cached_property
+    def choice_mdp(self) -> tabular.ChoiceMDP:
+        """The model as (state, action) rows: undiscounted, the episode ending where terminated
+        (built once, on first use: the tables are not to change after that)."""
+        moves = tabular.deterministic_matrix(self.next_state, self.terminated)
+        return tabular.choice_mdp(self.reward.reshape(-1), moves, self.n_actions)
+
     def features(self, states: np.ndarray) -> np.ndarray:
         """Feature vectors ``int64[N, n_features]`` of flat ``states`` (the observation the env would emit)."""
-        return np.stack(np.unravel_index(np.asarray(states, dtype=np.int64), self.nvec), axis=-1).astype(np.int64)
+        return self.index.values(states)
 
     def flat(self, features: np.ndarray) -> np.ndarray:
         """Flat indices of feature vectors ``[..., n_features]`` (inverse of :meth:`features`)."""
-        features = np.asarray(features, dtype=np.int64)
-        return np.ravel_multi_index(tuple(np.moveaxis(features, -1, 0)), self.nvec)
+        return self.index.index(features)
 
     def q_values(self, values: np.ndarray) -> np.ndarray:
         """One-step lookahead ``float64[S, A]``: reward plus ``values`` of the successor unless terminated."""
-        return self.reward + np.where(self.terminated, 0.0, values[self.next_state])
+        return tabular.q_values(self.choice_mdp, np.asarray(values, dtype=np.float64))
 
     def optimal_values(self, horizon: int = 1000) -> np.ndarray:
         """Optimal undiscounted return ``float64[S]`` within ``horizon`` steps, by finite-horizon value iteration.
@@ -77,19 +93,13 @@ class ExactModel:
         Iteration stops early once the values reach a fixed point (every further backup would return
         the same values, so the result equals the full-horizon one).
         """
-        values = np.zeros(self.n_states, dtype=np.float64)
-        for _ in range(int(horizon)):
-            new_values = self.q_values(values).max(axis=1)
-            if np.array_equal(new_values, values):
-                break
-            values = new_values
-        return values
+        return tabular.value_iteration(self.choice_mdp, tol=0.0, max_sweeps=int(horizon))[0]
 
     def greedy_policy(self, values: np.ndarray | None = None, horizon: int = 1000) -> np.ndarray:
         """Action table ``int64[S]`` greedy w.r.t. ``values`` (default: the optimal values), ties to the lowest action."""
         if values is None:
             values = self.optimal_values(horizon)
-        return self.q_values(values).argmax(axis=1).astype(np.int64)
+        return tabular.greedy(self.q_values(values)).astype(np.int64)
 
     def evaluate(self, policy: Policy, horizon: int = 1000) -> np.ndarray:
         """Undiscounted return ``float64[K]`` of following ``policy`` for at most ``horizon`` steps from each initial state.
@@ -163,30 +173,28 @@ class TabularMDP:
             initial[int(env.reset(seed=0)[0])] = 1.0
         return cls(go_on, reward, np.asarray(initial, dtype=np.float64) / np.sum(initial))
 
+    def choice_mdp(self, gamma: float = 1.0, policy: np.ndarray | None = None) -> tabular.ChoiceMDP:
+        """The tables as (state, action) rows with ``gamma`` in the entries (a dense matrix), or
+        with one row per state, the action of a deterministic ``policy`` ``int[S]``."""
+        S, A, _ = self.go_on.shape
+        go_on = self.go_on if gamma == 1.0 else gamma * self.go_on
+        if policy is None:
+            return tabular.choice_mdp(self.reward.reshape(-1), go_on.reshape(S * A, S), A)
+        rows, policy = np.arange(S), np.asarray(policy, dtype=np.int64)
+        return tabular.choice_mdp(self.reward[rows, policy], go_on[rows, policy], 1)
+
     def optimal_values(self, gamma: float, tol: float = 1e-12) -> np.ndarray:
-        """``V*`` by value iteration to ``tol``."""
-        values = np.zeros(self.reward.shape[0])
-        while True:
-            new = (self.reward + gamma * self.go_on @ values).max(axis=1)
-            if np.max(np.abs(new - values)) < tol:
-                return new
-            values = new
+        """``V*`` by value iteration until a sweep changes no value by ``tol`` or more."""
+        return tabular.value_iteration(self.choice_mdp(gamma), tol=float(np.nextafter(tol, 0.0)))[0]
 
     def policy_values(self, policy: np.ndarray, gamma: float) -> np.ndarray:
         """``V^pi`` of a deterministic policy ``int[S]``, by one linear solve."""
-        rows = np.arange(self.reward.shape[0])
-        policy = np.asarray(policy, dtype=np.int64)
-        return np.linalg.solve(np.eye(len(rows)) - gamma * self.go_on[rows, policy], self.reward[rows, policy])
+        return tabular.evaluate_policy(self.choice_mdp(gamma), np.asarray(policy, dtype=np.int64)).values
 
     def finite_horizon_values(self, horizon: int, policy: np.ndarray | None = None) -> np.ndarray:
         """Undiscounted ``horizon``-step values ``float64[S]``: optimal, or of a deterministic
         ``policy`` ``int[S]`` (a toy-text env's time limit as the horizon)."""
-        values = np.zeros(self.reward.shape[0])
-        rows = np.arange(len(values))
-        for _ in range(int(horizon)):
-            q = self.reward + self.go_on @ values
-            values = q.max(axis=1) if policy is None else q[rows, policy]
-        return values
+        return tabular.value_iteration(self.choice_mdp(1.0, policy), tol=None, max_sweeps=int(horizon))[0]
 
     def start_value(self, values: np.ndarray) -> float:
         """The expected value of ``values`` under the start distribution."""

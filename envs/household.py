@@ -11,6 +11,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces, utils
 
+from sb3_csrl import tabular
+
 from .render import (
     DONE,
     OUTLINE,
@@ -311,20 +313,25 @@ def spot_distances(slip: float = 0.1) -> np.ndarray:
     Every navigation action either reaches its intended pair (probability ``P``) or changes
     nothing, so the Bellman equation ``V(i) = max_a [-1 + P V(n) + (1 - P) V(i)]`` is equivalent to
     ``V(i) = max_a [V(n) - 1 / P]``: a deterministic shortest path with edge costs ``1 / P``
-    (``1 / (1 - slip)`` for forward and turns, 1 for the door actions), solved here exactly by
-    Bellman-Ford over all ten targets at once.
+    (``1 / (1 - slip)`` for forward and turns, 1 for the door actions), solved here exactly for
+    all ten targets at once by value iteration from ``-inf`` (Bellman-Ford: a sweep extends the
+    paths by one step).
     """
     tables = navigation_tables(slip)
     valid = tables.success > 0
     cost = np.where(valid, 1.0 / np.where(valid, tables.success, 1.0), np.inf)
-    dist = np.full((N_TASKS, N_PAIRS), np.inf)
-    dist[np.arange(N_TASKS), SPOT_PAIRS] = 0.0
-    for _ in range(N_PAIRS):
-        new = np.minimum(dist, (cost[None, :, :] + dist[:, tables.next_pair]).min(axis=1))
-        if np.array_equal(new, dist):
-            break
-        dist = new
-    return dist
+    # One MDP over (task, pair) states, flat index task * N_PAIRS + pair: a row (state, action)
+    # pays minus the action's cost, and the task's spot is terminal, worth 0.
+    at_spot = np.zeros((N_TASKS, N_PAIRS), dtype=bool)
+    at_spot[np.arange(N_TASKS), SPOT_PAIRS] = True
+    ends = ~valid.T[None, :, :] | at_spot[:, :, None]
+    reward = np.where(at_spot[:, :, None], 0.0, np.where(valid, -cost, -np.inf).T[None, :, :])
+    nxt = np.arange(N_TASKS)[:, None, None] * N_PAIRS + tables.next_pair.T[None, :, :]
+    n_actions = len(tables.actions)
+    moves = tabular.deterministic_matrix(nxt.reshape(-1, n_actions), ends.reshape(-1, n_actions))
+    mdp = tabular.choice_mdp(reward.reshape(-1), moves, n_actions)
+    start = np.where(at_spot, 0.0, -np.inf).reshape(-1)
+    return (0.0 - tabular.value_iteration(mdp, start, tol=0.0, max_sweeps=N_PAIRS)[0]).reshape(N_TASKS, N_PAIRS)
 
 
 def _eligible(mask: int, task: int) -> bool:

@@ -26,6 +26,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sb3_csrl import tabular
+
 from .render import RENDER_MODES, _warn_no_render_mode, check_render_mode
 
 #: MiniGrid's id of every action an env here may use, by name (``done`` is never needed).
@@ -818,15 +820,12 @@ class LayoutModel:
 
     def steps_to_goal(self) -> np.ndarray:
         """``float64[K]``: the fewest steps to success from each state (``inf`` where there is
-        no way), by value iteration on the step count."""
-        steps = np.full(len(self.states), np.inf)
-        ended = np.where(self.success, 1.0, np.inf)
-        for _ in range(len(self.states) + 1):
-            new = np.min(np.where(self.terminated, ended, 1.0 + steps[self.next_index]), axis=1)
-            if np.array_equal(new, steps):
-                break
-            steps = new
-        return steps
+        no way), by value iteration on the step count: every step pays -1, an unpaid end
+        ``-inf``, values start at ``-inf`` (no way known), and the steps are minus the values."""
+        cost = np.where(self.terminated & ~self.success, -np.inf, -1.0).reshape(-1)
+        mdp = tabular.choice_mdp(cost, tabular.deterministic_matrix(self.next_index, self.terminated), self.next_index.shape[1])
+        values, _ = tabular.value_iteration(mdp, np.full(len(self.states), -np.inf), tol=0.0, max_sweeps=len(self.states) + 1)
+        return 0.0 - values
 
     def policy_steps(self, actions: np.ndarray, horizon: int) -> np.ndarray:
         """``float64[S]``: the steps a deterministic policy (an action per state) takes from each

@@ -43,6 +43,7 @@ from sb3_csrl.conditions import (  # noqa: F401  (condition_features, condition_
     pseudo_reward_to_json,
 )
 from sb3_csrl.errors import HierarchyError
+from sb3_csrl.tabular import mixed_radix  # noqa: F401  (the strides of a task's states: model.py, parents.py use them from here)
 
 DEFAULT_ACTION = -1
 """Key of the shared default-action model ``a_empty`` (Algorithm 1, for actions that no
@@ -731,14 +732,6 @@ def check_action_space(actions: Sequence[str], space: Any, owner: str, algorithm
         raise HierarchyError(f"action space {space} starts at {int(space.start)}; {algorithm} needs actions numbered from 0")
     if int(space.n) != len(actions):
         raise HierarchyError(f"{owner} names {len(actions)} actions {list(actions)} but the action space {space} has {int(space.n)}")
-
-
-def mixed_radix(nvec: np.ndarray, features: Sequence[int]) -> np.ndarray:
-    """Strides that turn the values of ``features`` into one index (last feature fastest)."""
-    strides = np.ones(len(features), dtype=np.int64)
-    for i in range(len(features) - 2, -1, -1):
-        strides[i] = strides[i + 1] * nvec[features[i + 1]]
-    return strides
 
 
 def _intersect(feature_sets: Any) -> tuple[int, ...]:

@@ -70,7 +70,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from sb3_csrl.hierarchy import mixed_radix
+from sb3_csrl.tabular import mixed_radix
 
 AGREEMENT = "agreement"
 METHODS = (AGREEMENT,)

@@ -41,12 +41,12 @@ action and *computes* the model of every composite MAXQ task from its children's
   values and exit distributions). Each envelope is solved jointly and vectorized:
   warm-started value-iteration sweeps over the matrix of all (state, child) rows, then policy
   iteration with LU solves of ``(I - P_pi) [R_i, P_i] = [R_pi, P_pi(exits)]`` (dense numpy for
-  small envelopes, scipy.sparse for large ones) until the policy is stable, so values and
-  exit distributions are exact and do not depend on the order of computation. Solved
-  envelopes are cached per connected component; a primitive pair becoming known invalidates
-  the components that used it, those that read them as boundary and, up the hierarchy,
-  every component that read their models (recorded when it read them; old values stay as
-  warm starts).
+  small envelopes, scipy.sparse for large ones; the solver of :mod:`sb3_csrl.tabular`) until
+  the policy is stable, so values and exit distributions are exact and do not depend on the
+  order of computation. Solved envelopes are cached per connected component; a primitive pair
+  becoming known invalidates the components that used it, those that read them as boundary
+  and, up the hierarchy, every component that read their models (recorded when it read them;
+  old values stay as warm starts).
 - **Execution.** Hierarchically greedy, re-evaluated every step (Jong & Stone plan at every
   step): from the root, take the greedy child in the current state, descend until a
   primitive action, execute it. :meth:`RMAXQCore.greedy_actions` applies the same rule to a
@@ -70,12 +70,10 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 import scipy.sparse as sp
 import torch as th
 from gymnasium import spaces
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import splu
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
 
@@ -84,6 +82,9 @@ from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import HierarchyError
 from sb3_csrl.maxq import MaxQHierarchy
 from sb3_csrl.model import check_saved, optimistic_value
+from sb3_csrl.tabular import (
+    StateIndex, choice_mdp, evaluate_policy, greedy, policy_iteration, q_values, transition_matrix, value_iteration,
+)
 from sb3_csrl.wrappers import find_maxq_hierarchy
 
 END = -1
@@ -91,51 +92,6 @@ END = -1
 
 _NO_STATES: tuple[int, ...] = ()
 _NO_PROBS: tuple[float, ...] = ()
-
-
-class Space:
-    """The states of one MAXQ task: the values of its relevant features as a flat index
-    (mixed radix, last feature fastest), with the maps to and from full states and between
-    a task's states and its child's (whose features lie inside the task's)."""
-
-    def __init__(self, nvec: np.ndarray, features: Sequence[int]) -> None:
-        self.features = tuple(int(f) for f in features)
-        self.nvec = np.asarray(nvec, dtype=np.int64)[list(self.features)]
-        self.full_nvec = np.asarray(nvec, dtype=np.int64)
-        strides = np.ones(len(self.features), dtype=np.int64)
-        for i in range(len(self.features) - 2, -1, -1):
-            strides[i] = strides[i + 1] * self.nvec[i + 1]
-        self.strides = strides
-        self.size = int(np.prod(self.nvec, dtype=np.float64))
-        self._stride_of = dict(zip(self.features, strides.tolist()))
-
-    def index(self, states: np.ndarray) -> np.ndarray:
-        """Flat indices int64[N] of full feature vectors [N, n_features]."""
-        return np.asarray(states, dtype=np.int64)[:, list(self.features)] @ self.strides
-
-    def index_one(self, state: Sequence[int]) -> int:
-        """The flat index of one full feature vector."""
-        return sum(int(state[f]) * st for f, st in self._stride_of.items())
-
-    def embed(self, flat: np.ndarray) -> np.ndarray:
-        """Full feature vectors [N, n_features] of flat indices, 0 in the features outside."""
-        flat = np.asarray(flat, dtype=np.int64)
-        out = np.zeros((flat.shape[0], len(self.full_nvec)), dtype=np.int64)
-        out[:, list(self.features)] = (flat[:, None] // self.strides) % self.nvec
-        return out
-
-    def child_index(self, child: Space, flat: np.ndarray) -> np.ndarray:
-        """The child's flat indices of this space's states (the child's features are a subset)."""
-        return child.index(self.embed(flat))
-
-    def lift(self, child: Space, flat: np.ndarray, child_flat: np.ndarray) -> np.ndarray:
-        """This space's states ``flat`` with the child's features set to those of ``child_flat``
-        (the features outside the child's keep their values: the child does not change them)."""
-        flat = np.asarray(flat, dtype=np.int64)
-        mine = np.array([self._stride_of[f] for f in child.features], dtype=np.int64)
-        old = ((flat[:, None] // mine) % child.nvec) @ mine
-        new = ((np.asarray(child_flat, dtype=np.int64)[:, None] // child.strides) % child.nvec) @ mine
-        return flat - old + new
 
 
 class PrimitiveModels:
@@ -278,8 +234,9 @@ class RMAXQCore:
         self.order = hierarchy.task_names  # root first; every task before its child tasks
         # Each task's states: its relevant features (all of them without state abstraction).
         names = hierarchy.feature_names
+        self.full = StateIndex(self.nvec)
         self.space = {
-            t: Space(self.nvec, [names.index(f) for f in (hierarchy.task_features(t) if state_abstraction else names)])
+            t: StateIndex(self.nvec, [names.index(f) for f in (hierarchy.task_features(t) if state_abstraction else names)])
             for t in self.order
         }
         # A primitive action's model is learned over the features of the task that executes it
@@ -324,12 +281,11 @@ class RMAXQCore:
 
     def flat(self, states: np.ndarray) -> np.ndarray:
         """Flat indices int64[N] of feature vectors [N, n_features]."""
-        states = np.asarray(states, dtype=np.int64).reshape(-1, len(self.nvec))
-        return np.ravel_multi_index(tuple(states.T), tuple(self.nvec.tolist())).astype(np.int64)
+        return self.full.index(np.asarray(states, dtype=np.int64).reshape(-1, len(self.nvec)))
 
     def features(self, flat: np.ndarray) -> np.ndarray:
         """Feature vectors [N, n_features] of flat indices."""
-        return np.stack(np.unravel_index(np.asarray(flat, dtype=np.int64), tuple(self.nvec.tolist())), axis=1)
+        return self.full.values(flat)
 
     def _terminal(self, task: str, flat: np.ndarray) -> np.ndarray:
         """Where ``T_task`` holds, for states of the task's space (``T_task`` reads only its features)."""
@@ -641,80 +597,35 @@ class RMAXQCore:
                 f"task is finished and has no model there; ask for its model only where it is not finished"
             )
         dense = n <= self.DENSE_STATES and n * k * width <= self.DENSE_ENTRIES
-        if dense:
-            M: Any = np.zeros((n * k, width))
-            np.add.at(M, (t_row, cols), t_p)
-            M_v = M[:, : n + nb]
-        else:
-            M = sp.csr_matrix((t_p, (t_row, cols)), shape=(n * k, width))
-            M_v = M[:, : n + nb].tocsr()
+        M = transition_matrix(t_row, cols, t_p, (n * k, width), dense)
         V_B = np.array([self.value[task][x] for x in bstates], dtype=np.float64)
-        R_model = R  # the rewards of the model handed up (a pseudo-reward never enters it)
+        model = plan = choice_mdp(R, M, k, V_B)  # the model handed up; the one the policy is chosen on
         if task in self.pseudo:  # the policy is chosen on R + R~ at the exits, from the boundary's pseudo-values
             exits_flat = np.fromiter(exit_of, dtype=np.int64, count=nt)  # in column order
             space = self.space[task]
             bonus = pseudo_reward_values(self.pseudo[task], self.hierarchy.columns(space.embed(exits_flat)), nt)
-            R = R + np.asarray(M[:, n + nb :] @ bonus).reshape(-1)
-            V_B_model, V_B = V_B, np.array([self.pvalue[task][x] for x in bstates], dtype=np.float64)
+            plan = model.with_values(R + np.asarray(M[:, n + nb :] @ bonus).reshape(-1), [self.pvalue[task][x] for x in bstates])
         warm = self.warm[task]
         V = np.array([warm.get(s, 0.0) for s in states], dtype=np.float64)
-        ext = np.concatenate([V, V_B])
-
-        def q_values(values: np.ndarray) -> np.ndarray:
-            ext[:n] = values
-            return (R + M_v @ ext).reshape(n, k)
-
         # Value iteration (warm-started), then policy iteration with exact evaluations.
-        for _ in range(self.max_sweeps):
-            new = q_values(V).max(axis=1)
-            self.sweeps += 1
-            delta = float(np.max(np.abs(new - V)))
-            V = new
-            if delta <= self.tol:
-                break
-        Q = q_values(V)
-        policy = Q.argmax(axis=1)
-        rows = np.arange(n)
-        for _ in range(10 * n + 10):
-            solve, P_pi, V = self._evaluate(R, M, n, nb, k, policy, V_B, dense)
-            Q = q_values(V)
-            best = Q.max(axis=1)
-            current = Q[rows, policy]
-            better = best > current + self.IMPROVE * (1.0 + np.abs(current))
-            self.policy_iterations += 1
-            if not better.any():
-                break
-            policy = np.where(better, Q.argmax(axis=1), policy)
-        best = Q.max(axis=1)
-        final = np.argmax(Q >= (best - self.TIE * (1.0 + np.abs(best)))[:, None], axis=1)  # the first tied child
+        V, sweeps = value_iteration(plan, V, self.tol, self.max_sweeps)
+        self.sweeps += sweeps
+        policy, evaluation, Q, iterations = policy_iteration(plan, q_values(plan, V).argmax(axis=1), self.IMPROVE)
+        self.policy_iterations += iterations
+        final = greedy(Q, self.TIE)  # the first tied child
         if not np.array_equal(final, policy):
             policy = final
-            solve, P_pi, V = self._evaluate(R, M, n, nb, k, policy, V_B, dense)
+            evaluation = evaluate_policy(plan, policy)
         pseudo_values = None
-        if task in self.pseudo:  # the values handed up: the chosen policy on the real rewards
-            pseudo_values = V
-            solve, P_pi, V = self._evaluate(R_model, M, n, nb, k, policy, V_B_model, dense)
-        exit_rows = self._exit_distributions(task, solve, P_pi, n, nb, bstates, list(exit_of), dense)
-        self._cache(task, states, V, policy, exit_rows, t_row // k, cols, n, nb, bstates, n_sources, [(row // k, c, x) for row, c, x in rec["uses"]])
+        if plan is not model:  # the values handed up: the chosen policy on the real rewards
+            pseudo_values = evaluation.values
+            evaluation = evaluate_policy(model, policy)
+        exit_rows = self._exit_distributions(task, evaluation.solve, evaluation.rows, n, nb, bstates, list(exit_of), dense)
+        uses = [(row // k, c, x) for row, c, x in rec["uses"]]
+        self._cache(task, states, evaluation.values, policy, exit_rows, t_row // k, cols, n, nb, bstates, n_sources, uses)
         if pseudo_values is not None:
             self.pvalue[task].update(zip(states, pseudo_values.tolist()))
         self.solves += 1
-
-    @staticmethod
-    def _evaluate(R: np.ndarray, M: Any, n: int, nb: int, k: int, policy: np.ndarray, V_B: np.ndarray, dense: bool) -> tuple[Any, Any, np.ndarray]:
-        """Exact values of ``policy``: ``(I - P_pi^NN) V = R_pi + P_pi^NB V_B``; also the factorized solver."""
-        chosen = np.arange(n) * k + policy
-        P_pi = M[chosen]
-        b = R[chosen] + (P_pi[:, n : n + nb] @ V_B if nb else 0.0)
-        if dense:
-            factors = scipy.linalg.lu_factor(np.eye(n) - P_pi[:, :n], check_finite=False)
-
-            def solve(rhs: np.ndarray) -> np.ndarray:
-                return scipy.linalg.lu_solve(factors, rhs, check_finite=False)
-
-        else:
-            solve = splu((sp.identity(n, format="csc") - P_pi[:, :n]).tocsc()).solve
-        return solve, P_pi, solve(np.asarray(b, dtype=np.float64))
 
     def _exit_distributions(self, task: str, solve: Any, P_pi: Any, n: int, nb: int, bstates: list[int], terminal: list[int], dense: bool) -> list[tuple[tuple[int, ...], tuple[float, ...]]]:
         """``P_i(x|s)`` per envelope state: ``(I - P_pi^NN) E = P_pi^NX + P_pi^NB E_B`` (in column chunks)."""

@@ -27,8 +27,9 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from sb3_csrl.model import DENSE_INDEX_LIMIT, FactoredModel, NodeModel, mixed_radix
+from sb3_csrl.model import DENSE_INDEX_LIMIT, FactoredModel, NodeModel
 from sb3_csrl.planning import TaskModel, greedy_action
+from sb3_csrl.tabular import mixed_radix
 
 # Outcomes of one call of the kernel.
 SIM_OK, SIM_STEP_LIMIT, SIM_FICTITIOUS = 0, 1, 2
