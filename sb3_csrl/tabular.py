@@ -145,7 +145,9 @@ class ChoiceMDP:
     Row ``s * k + j`` is choice ``j`` in state ``s``: ``Q(s, j) = reward[s * k + j] +
     transition[s * k + j] @ [V, fixed]``. Columns ``0..n-1`` are the states solved; the next
     ``len(fixed)`` columns are states of fixed value; any further columns are exits, worth 0
-    (their entries matter only to exit distributions, see :func:`evaluate_policy`).
+    (their entries matter only to exit distributions, see :func:`evaluate_policy`). A state with
+    fewer choices than ``k`` (an SMDP state where not every child applies) pads its rows with
+    ``-inf`` rewards and no entries. Build it with :func:`choice_mdp`.
     """
 
     reward: np.ndarray
@@ -173,6 +175,7 @@ class ChoiceMDP:
     def with_values(self, reward: np.ndarray, fixed: np.ndarray | None = None) -> ChoiceMDP:
         """The same transitions with other rewards (and fixed values), e.g. a task's real
         rewards beside the pseudo-rewarded ones its policy is chosen on."""
+        reward = np.asarray(reward, dtype=np.float64).reshape(-1)
         return replace(self, reward=reward, fixed=self.fixed if fixed is None else np.asarray(fixed, dtype=np.float64))
 
 
@@ -202,6 +205,18 @@ def q_values(mdp: ChoiceMDP, values: np.ndarray) -> np.ndarray:
     return (mdp.reward + valued @ extended).reshape(mdp.n_states, mdp.n_choices)
 
 
+def _best(q: np.ndarray) -> np.ndarray:
+    """``q.max(axis=1)``; on many states with few choices by a loop over the choices (numpy's
+    reduction over short rows is slow there), the same maxima."""
+    n, k = q.shape
+    if n < 1024 or k > 16:
+        return q.max(axis=1)
+    best = q[:, 0].copy()
+    for j in range(1, k):
+        np.maximum(best, q[:, j], out=best)
+    return best
+
+
 def value_iteration(
     mdp: ChoiceMDP, values: np.ndarray | None = None, tol: float | None = 0.0, max_sweeps: int | None = None
 ) -> tuple[np.ndarray, int]:
@@ -212,6 +227,8 @@ def value_iteration(
 
     A caller stopping on a strict ``change < tol`` passes ``np.nextafter(tol, 0)``.
     """
+    if tol is None and max_sweeps is None:
+        raise ValueError("value_iteration needs a tolerance or a number of sweeps")
     n = mdp.n_states
     extended = np.concatenate([np.zeros(n) if values is None else np.asarray(values, dtype=np.float64), mdp.fixed])
     valued = mdp.transition if mdp.valued is None else mdp.valued
@@ -220,7 +237,9 @@ def value_iteration(
     sweeps = 0
     while max_sweeps is None or sweeps < max_sweeps:
         extended[:n] = current
-        new = (reward + valued @ extended).reshape(n, k).max(axis=1)
+        q = valued @ extended
+        q += reward  # in place: the same sums as reward + q
+        new = _best(q.reshape(n, k))
         sweeps += 1
         if tol is None:
             current = new

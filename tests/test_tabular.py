@@ -272,3 +272,10 @@ def test_exit_columns_carry_no_value_and_fixed_columns_their_own():
     assert tabular.evaluate_policy(twin, np.array([0])).values[0] == pytest.approx(2.0)
     with pytest.raises(ValueError):
         tabular.choice_mdp(np.array([1.0, 2.0, 3.0]), matrix, 2)
+
+
+def test_value_iteration_needs_a_way_to_stop():
+    mdp = tabular.choice_mdp(np.array([1.0]), np.array([[0.5]]), 1)
+    with pytest.raises(ValueError):
+        tabular.value_iteration(mdp, tol=None, max_sweeps=None)
+    assert tabular.value_iteration(mdp, tol=None, max_sweeps=3) == (pytest.approx(np.array([1.75])), 3)
