@@ -22,6 +22,7 @@ learned from real executions of the children instead of simulated.
 
 from __future__ import annotations
 
+import operator
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -507,10 +508,11 @@ class SimulatedOutcomes:
             return Row(False, self.selection.core.v_max, [], _NO_WEIGHTS, new)
         mean, targets, weights = result.backup_terms(self.selection.core.gamma)
         if features is not None:
+            positions = self.selection.child_positions[i]  # the features as Python ints (fast list indexing)
             full = list(state)
             expanded = []
             for target in targets:
-                for f, v in zip(features, target):
+                for f, v in zip(positions, target):
                     full[f] = v
                 expanded.append(tuple(full))
             targets = expanded
@@ -538,7 +540,7 @@ class SimulatedOutcomes:
         """(outcome of child ``i`` from ``state`` (``None``: not cached and not ``simulate``),
         the features its states hold (``None``: all), whether it was newly simulated)."""
         features = self.projection(i)
-        key = ((state if features is None else tuple(state[f] for f in features)), i)
+        key = ((state if features is None else self.selection.child_digits[i](state)), i)
         store = self.store
         hit = store.get(key)
         if hit is not None:
@@ -601,6 +603,11 @@ class TaskSelection:
         self.cache = OutcomeCache(core.max_cache, self.refresh)
         self._masks: dict[State, tuple[np.ndarray, bool]] = {}  # pure memo: state -> (applicable, finished)
         self.child_features = [np.array(h.node_features(c.name), dtype=np.int64) for c in self.children]
+        self.child_positions = [features.tolist() for features in self.child_features]
+        # a state's values of each child's features, as a tuple (a projected outcome's key)
+        self.child_digits = [
+            operator.itemgetter(*f) if len(f) > 1 else (lambda state, f=tuple(f): tuple(state[g] for g in f)) for f in self.child_positions
+        ]
         self.outside: dict[int, np.ndarray] = {}  # leaf child -> factor ids outside its features (structure)
         if self.refresh:
             packed = core.packed
