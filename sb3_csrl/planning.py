@@ -94,17 +94,23 @@ def no_predecessors(n_states: int, n_edges: int) -> Predecessors:
 
 
 @njit(cache=True)
-def q_value(model, values, s, a):  # pragma: no cover - compiled
-    """Bellman backup of one state-action pair (an unknown pair is worth ``v_max``: Algorithm 1,
-    lines 12-13, the fictitious state)."""
-    if not model.known[s, a]:
-        return model.v_max
+def _expected(model, values, s, a):  # pragma: no cover - compiled
+    """``sum over s' of P(s', episode goes on | s, a) * values[s']`` for a known pair."""
     total = 0.0
     for j in range(model.nxt.shape[2]):
         p = model.prob[s, a, j]
         if p > 0.0:
             total += p * values[model.nxt[s, a, j]]
-    return model.reward[s, a] + model.gamma * total
+    return total
+
+
+@njit(cache=True)
+def q_value(model, values, s, a):  # pragma: no cover - compiled
+    """Bellman backup of one state-action pair (an unknown pair is worth ``v_max``: Algorithm 1,
+    lines 12-13, the fictitious state)."""
+    if not model.known[s, a]:
+        return model.v_max
+    return model.reward[s, a] + model.gamma * _expected(model, values, s, a)
 
 
 @njit(cache=True)
@@ -112,12 +118,7 @@ def reach_value(model, reach, s, a):  # pragma: no cover - compiled
     """``E[gamma ** T]`` of reaching the goal after action ``a`` in ``s`` (goal-directed ties)."""
     if not model.known[s, a]:
         return model.reach_unknown
-    total = 0.0
-    for j in range(model.nxt.shape[2]):
-        p = model.prob[s, a, j]
-        if p > 0.0:
-            total += p * reach[model.nxt[s, a, j]]
-    return model.gamma * total
+    return model.gamma * _expected(model, reach, s, a)
 
 
 @njit(cache=True)

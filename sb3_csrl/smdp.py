@@ -229,6 +229,23 @@ class SolvedSMDP:
         return policy
 
 
+def _sweep(
+    backup: Callable[[np.ndarray], np.ndarray], start: np.ndarray, owners: np.ndarray, starts: np.ndarray, tol: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Iterate ``V(s) = max over the rows of s of backup(V)`` from ``start`` (not changed) until no
+    value moves by ``tol`` (at most 10,000 sweeps); returns the values and the last sweep's rows."""
+    values = start
+    for _ in range(10_000):
+        rows = backup(values)
+        new = values.copy()
+        new[owners] = np.maximum.reduceat(rows, starts)
+        converged = np.max(np.abs(new - values)) < tol
+        values = new
+        if converged:
+            break
+    return values, rows
+
+
 def solve_smdp(smdp: SMDP, v0: StartValues, settings: SolveSettings) -> SolvedSMDP:
     """SMDP value iteration from ``v0``: Q(s, i) = R(s, i) + E[gamma^tau V(s')], V(s) = max_i Q(s, i)
     over the expanded states; a failed pair is worth ``v_max``; the frontier and the states where
@@ -248,30 +265,24 @@ def solve_smdp(smdp: SMDP, v0: StartValues, settings: SolveSettings) -> SolvedSM
     starts = np.flatnonzero(np.r_[True, row_state[1:] != row_state[:-1]])
     owners = row_state[starts]
     counts = np.diff(np.r_[starts, len(row_state)])
-    q = row_const.copy()
-    for _ in range(10_000):
+
+    def value_backup(v: np.ndarray) -> np.ndarray:
         # Q(s, i) = R(s, i) + sum over s' of E[gamma^tau; s'] V(s') (Algorithm 2's R and P)
-        q = row_const + np.bincount(edge_row, weights=edge_weight * values[edge_target], minlength=len(row_state))
+        q = row_const + np.bincount(edge_row, weights=edge_weight * v[edge_target], minlength=len(row_state))
         q[failed] = settings.v_max  # R(s, i) = R_max with P(s|s, i) = 1
-        new = values.copy()
-        new[owners] = np.maximum.reduceat(q, starts)
-        if np.max(np.abs(new - values)) < settings.tol:
-            values = new
-            break
-        values = new
+        return q
+
+    values, q = _sweep(value_backup, values, owners, starts, settings.tol)
     best = np.repeat(np.maximum.reduceat(q, starts), counts)
     if settings.goal_directed:  # then the reach, among the children within slack of the best Q
         eligible = q >= best - settings.slack
-        for _ in range(10_000):
-            q_reach = np.bincount(edge_row, weights=edge_weight * reach[edge_target], minlength=len(row_state))
+
+        def reach_backup(r: np.ndarray) -> np.ndarray:
+            q_reach = np.bincount(edge_row, weights=edge_weight * r[edge_target], minlength=len(row_state))
             q_reach[failed] = settings.reach_unknown
-            masked = np.where(eligible, q_reach, -1.0)
-            new = reach.copy()
-            new[owners] = np.maximum.reduceat(masked, starts)
-            if np.max(np.abs(new - reach)) < settings.tol_reach:
-                reach = new
-                break
-            reach = new
+            return np.where(eligible, q_reach, -1.0)
+
+        reach, masked = _sweep(reach_backup, reach, owners, starts, settings.tol_reach)
         top = eligible & (masked >= np.repeat(np.maximum.reduceat(masked, starts), counts) - settings.reach_slack)
     else:
         top = q >= best - 1e-9
