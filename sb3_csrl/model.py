@@ -570,6 +570,7 @@ class NodeModel:
         self.slack, self.reach_slack = planning.goal_slacks(tol, gamma) if self.goal_directed else (planning.TIE, planning.TIE_REACH)
         self.reach_unknown = float(reach_unknown)
         self._tables_for = -1  # the model's sources_version the kernel's table arrays were read for
+        self._work: tuple[np.ndarray, np.ndarray] | None = None  # propagate's buffers (see _solve)
         del digits
         S, A = self.n_states, len(self.actions)
         self.nxt = np.zeros((S, A, 1), dtype=np.int32)  # state indices: below MAX_NODE_STATES
@@ -906,8 +907,10 @@ class NodeModel:
         self.rebuild()
 
     def _solve(self, seeds: np.ndarray) -> None:
-        self.backups += planning.propagate(
-            self.task_model(), self.links, self.values, self.reach, seeds, self.tol, np.int64(1) << 60,
+        if self._work is None:  # value iteration's queue, kept: a node re-plans thousands of times
+            self._work = (np.empty(self.n_states, dtype=np.int64), np.zeros(self.n_states, dtype=np.bool_))
+        self.backups += planning.propagate_in(
+            self.task_model(), self.links, self.values, self.reach, seeds, self.tol, np.int64(1) << 60, *self._work,
         )
 
     def act(self, state: Sequence[int]) -> int:

@@ -185,20 +185,26 @@ def relink(model, links, states, a):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def propagate(model, links, values, reach, seeds, tol, max_backups):  # pragma: no cover - compiled
+    """:func:`propagate_in` with buffers of its own (a caller that plans often keeps its own)."""
+    queue, queued = np.empty(values.shape[0], dtype=np.int64), np.zeros(values.shape[0], dtype=np.bool_)
+    return propagate_in(model, links, values, reach, seeds, tol, max_backups, queue, queued)
+
+
+@njit(cache=True)
+def propagate_in(model, links, values, reach, seeds, tol, max_backups, queue, queued):  # pragma: no cover - compiled
     """Algorithm 1, line 23 (solve the task's model): asynchronous value iteration from the
     states in ``seeds``; updates ``values`` (and, goal-directed, ``reach``) in place.
 
     A state whose value moves by more than ``tol`` (or its reach by more than ``tol * (1 -
     gamma)``, so that reach keeps the precision its ties need) queues its predecessors.
-    Returns the number of Bellman backups (``max_backups`` bounds the work).
+    Returns the number of Bellman backups (``max_backups`` bounds the work). ``queue`` (int64)
+    and ``queued`` (bool, all False) are work buffers of one entry a state, left as given.
     """
     n_states = values.shape[0]
     row_edges = model.nxt.shape[1] * model.nxt.shape[2]
     tol_reach = tol * (1.0 - model.gamma)
     q = np.empty(model.nxt.shape[1])
-    queue = np.empty(n_states, dtype=np.int64)  # ring buffer; each state at most once in the queue
-    queued = np.zeros(n_states, dtype=np.bool_)
-    head_pos = 0
+    head_pos = 0  # queue is a ring buffer; each state at most once in it
     size = 0
     for i in range(seeds.shape[0]):
         s = seeds[i]
@@ -239,6 +245,10 @@ def propagate(model, links, values, reach, seeds, tol, max_backups):  # pragma: 
                     queue[(head_pos + size) % n_states] = p
                     size += 1
                 e = links.edge_next[e]
+    while size > 0:  # stopped by max_backups: the buffers go back as they came
+        queued[queue[head_pos]] = False
+        head_pos = (head_pos + 1) % n_states
+        size -= 1
     return backups
 
 

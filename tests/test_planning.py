@@ -269,6 +269,29 @@ def test_propagate_respects_max_backups():
     assert n == 3
 
 
+def test_propagate_in_leaves_its_buffers_as_given_and_solves_as_propagate():
+    """A node's kept buffers: cut off by max_backups or not, ``queued`` comes back all False, and
+    the values are those of propagate with buffers of its own."""
+    mdp = random_mdp(4, 12, 2, 2)
+    S = 12
+    queue, queued = np.empty(S, dtype=np.int64), np.zeros(S, dtype=bool)
+    for limit in (np.int64(3), NO_LIMIT):
+        results = []
+        for own in (False, True):
+            links = new_links(S, 2, 2)
+            link_all(mdp, links)
+            values = np.where(mdp["terminal"], 0.0, V_MAX)
+            seeds = np.arange(S, dtype=np.int64)
+            if own:
+                n = planning.propagate_in(task_model(mdp), links, values, np.zeros(S), seeds, TOL, limit, queue, queued)
+                assert not queued.any()
+            else:
+                n = planning.propagate(task_model(mdp), links, values, np.zeros(S), seeds, TOL, limit)
+            results.append((n, values))
+        assert results[0][0] == results[1][0]
+        np.testing.assert_array_equal(results[0][1], results[1][1])
+
+
 # --------------------------------------------------------------------------------------
 # greedy_action
 # --------------------------------------------------------------------------------------
