@@ -222,7 +222,7 @@ class CountStore:
     when they grow, so a table reads them through the store.
     """
 
-    def __init__(self, row_fields: dict[str, Any], slot_fields: dict[str, Any]) -> None:
+    def __init__(self, row_fields: dict[str, Any], slot_fields: dict[str, Any], index_size: int = 0) -> None:
         self.row_fields = {"total": np.int64, "known": np.bool_, **row_fields}
         self.slot_fields = dict(slot_fields)
         self.used = np.ones(1, dtype=np.int64)  # rows in use (row 0: the sentinel); an array, so the step kernel can allocate
@@ -230,7 +230,9 @@ class CountStore:
             setattr(self, name, np.zeros(16, dtype=dtype))
         for name, dtype in self.slot_fields.items():
             setattr(self, name, np.zeros((16, 1), dtype=dtype))
-        self.index = np.zeros(0, dtype=np.int32)  # the dense indexes of the tables, concatenated
+        # the dense indexes of the tables, concatenated; ``index_size``: their total domain, when
+        # known, so that the index is allocated once (it can be most of a model's memory)
+        self.index = np.zeros(index_size, dtype=np.int32)
         self._index_used = 0
         self.n_tables = 0
         self.n_known = np.zeros(4, dtype=np.int64)  # per table
@@ -422,8 +424,8 @@ class _Rows:
         for row in self._rows:
             for name in (*self.store.row_fields, *self.store.slot_fields):
                 getattr(self.store, name)[row] = 0
-        if self.index_start >= 0:
-            self.dense[:] = 0
+        if self.index_start >= 0:  # only the entries in use: the rest of the index was never touched (nor paged in)
+            self.store.index[self.index_start + self.keys()] = 0
         self._clear()
         for key in np.asarray(state["parents"], dtype=np.int64).tolist():
             self._row(key)

@@ -185,8 +185,11 @@ class FactoredModel:
         self._readers: dict[tuple[int, int], list[NodeModel]] = {}  # factor key -> nodes reading it
         nvec = hierarchy.nvec
         # every table of the model in two stores, so that one compiled call counts a step
-        self.transition_store = CountStore({}, TransitionCounts._slot_fields)
-        self.reward_store = CountStore(RewardCounts._row_fields, RewardCounts._slot_fields)
+        dense = lambda domains: sum(d for d in domains if d <= DENSE_INDEX_LIMIT)  # noqa: E731  (the index's size)
+        transition_domains = [hierarchy.domain_size(hierarchy.parent(k, a)) for k, a in hierarchy.factor_keys()]
+        reward_domains = [hierarchy.domain_size(hierarchy.reward_parent(a)) for a in range(hierarchy.n_actions)]
+        self.transition_store = CountStore({}, TransitionCounts._slot_fields, dense(transition_domains))
+        self.reward_store = CountStore(RewardCounts._row_fields, RewardCounts._slot_fields, dense(reward_domains))
         self.transitions: dict[tuple[int, int], TransitionCounts] = {
             key: TransitionCounts(m, hierarchy.domain_size(hierarchy.parent(key[0], key[1])), self.transition_store)
             for key in hierarchy.factor_keys()
