@@ -705,6 +705,8 @@ class NodeModel:
         of every state (MiniGrid's nodes have millions)."""
         entry = self._inverse.get(use)
         if entry is None or entry[0] is not source:
+            if entry is not None:  # another source (parent learning changed the parents): its marks first
+                self._resolve_marks(use, entry)
             values = index if source is None else source.project(index)
             known = self._sorted.get(id(values))
             if known is not None and known[0] is values:
@@ -726,6 +728,16 @@ class NodeModel:
             self.marks += 1
             self._pending_values[j].add((use, parent))
             self._has_dirty = True
+
+    def _resolve_marks(self, use: tuple[Any, int], entry: tuple[Any, np.ndarray, np.ndarray]) -> None:
+        """Turn the pending ``(use, parent value)`` pairs into states while ``entry`` (the sort
+        they were marked under) still says which states a value means."""
+        j = use[1]
+        pairs = [pair for pair in self._pending_values[j] if pair[0] == use]
+        _, order, starts = entry
+        for pair in pairs:
+            self._pending_values[j].discard(pair)
+            self._mark(j, order[starts[pair[1]] : starts[pair[1] + 1]])
 
     def _mark(self, j: int, states: np.ndarray) -> None:
         if len(states):

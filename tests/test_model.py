@@ -833,3 +833,29 @@ def test_actions_with_the_same_parents_share_one_parent_index_and_one_sort():
     rows = node.pending_rows()
     assert rows.tolist() == [[0, 4], [1, 4]]  # the one state whose parents {x, y} read 4, for each action
     assert len(node._sorted) == 1  # one sort served both actions
+
+
+def test_marks_made_under_one_parent_subset_survive_a_switch_to_another():
+    """Parent learning can change the parents a factor is planned with while a node holds
+    marks made under the old ones (a task not planned for long, as in the household): the
+    marked states stay those the old parent value meant, and a value the new subset does not
+    have raises nothing (it raised IndexError before)."""
+
+    class Projection:  # a source that reads the node's parent values through a map
+        def __init__(self, table):
+            self.table = np.asarray(table)
+
+        def project(self, index):
+            return self.table[index]
+
+    h = Hierarchy(
+        features={"x": 3, "y": 2}, actions=["a"], nodes=[Task("T", ["x", "y"], ["a"], goal={"x": 2})], root=["T"],
+    )
+    node = NodeModel(FactoredModel(h, 1), "T", GAMMA, V_MAX)
+    node.rebuild()
+    (key, index), *_ = node.parent_index[0]
+    full, coarse = Projection(np.arange(6)), Projection(np.arange(6) % 2)  # parent value 5, then 2 values
+    node._mark_value(0, (key, 0), full, index, 5)  # marked under the full parents: the state with value 5
+    node._mark_value(0, (key, 0), coarse, index, 0)  # the parents changed: value 0 of the new subset
+    expected = np.flatnonzero(index == 5).tolist() + np.flatnonzero(index % 2 == 0).tolist()
+    assert node.pending_rows()[:, 1].tolist() == sorted(set(expected))
