@@ -3,12 +3,35 @@
 from __future__ import annotations
 
 import functools
+import gc
+import os
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
+
+
+def _resident_bytes() -> int:
+    """This process's resident memory (Linux's /proc; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return 0
+
+
+@pytest.fixture(autouse=True)
+def _free_cyclic_models():
+    """After a test that left its worker large, free the models it built. A model is a reference
+    cycle (SB3's algorithms are too: model, env, logger, callbacks), so its arrays wait for
+    Python's cycle collector, which counts objects, not bytes: a few tests of the big MiniGrid
+    envs in a row grew one pytest worker to 17 GB and the kernel killed it."""
+    yield
+    if _resident_bytes() > 2 * 1024**3:
+        gc.collect()
 
 
 class StopAfter(BaseCallback):
