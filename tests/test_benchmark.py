@@ -333,9 +333,11 @@ def test_minigrid_missing_is_named_with_its_extra(tmp_path, monkeypatch, capsys)
 
 @pytest.mark.slow
 def test_the_minigrid_suite_end_to_end(tmp_path, capsys):
-    """One seed of every row at 3,000 steps, each run in a process of its own: CSRL and flat R-MAX
-    succeed and are optimal from every start; DQN's gap is its shortfall, marked."""
-    assert main(["--suite", "minigrid", "--seeds", "1", "--steps", "3000", "--no-progress", "--out", str(tmp_path)]) == 0
+    """One seed of every row on DoorKey 5x5 at 3,000 steps, each run in a process of its own: CSRL
+    and flat R-MAX succeed and are optimal from every start; DQN's gap is its shortfall, marked.
+    (The suite's larger envs need more steps than 3,000: their own budgets, in the suite.)"""
+    assert main(["--suite", "minigrid", "--envs", "DoorKey5x5", "--seeds", "1", "--steps", "3000", "--no-progress",
+                 "--out", str(tmp_path)]) == 0
     runs = pd.read_csv(tmp_path / "minigrid_runs.csv").set_index("algorithm")
     for algo in ("csrl", "factored_rmax_flat"):
         assert runs.loc[algo, "steps_to_0.95_success"] < 3000 and runs.loc[algo, "optimality_gap"] == 0.0
