@@ -9,6 +9,9 @@
   :mod:`csrl_envs.pickup_place_n` (``optimal_return``, ``optimal_mean_return``).
 - ``CSRL/Household-v0``: the household robot (20x20 house, four rooms, ten chores,
   :class:`HouseholdEnv`), wrapped with its Multi-CSRL hierarchy and capped at 1000 steps.
+- ``CSRL/Coffee-v0``: Boutilier et al.'s coffee robot, episodic and stochastic (rain and the
+  user's wish change by themselves, moves slip; :class:`~csrl_envs.coffee.CoffeeRobotEnv`), with
+  its exact model in :mod:`csrl_envs.coffee`, capped at 200 steps.
 
 The environment classes carry the same hierarchy, DBN and MAXQ hierarchy in their
 ``metadata`` when made directly (``CSRL(PickupPlaceEnv())``). For gymnasium's own

@@ -22,6 +22,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from .coffee import CoffeeRobotEnv
+from .coffee import optimal_mean_return as coffee_optimum
+from .coffee import optimality_gap as coffee_gap
 from .exact import TabularMDP
 from .household import HouseholdEnv
 from .minigrid import (
@@ -281,6 +284,15 @@ BUNDLED_ENVS: tuple[BundledEnv, ...] = (
         # the mean of what it was paid there, and the flat task (no goal to reach soonest) then
         # takes longer paths from some starts; with reward="step_cost" the gap is 0
         gap_tolerance=0.0113,
+    ),
+    BundledEnv(
+        "CSRL/Coffee-v0", "Boutilier et al.'s coffee robot, episodic: rain and the user's wish change by themselves, moves slip",
+        "coffee", CoffeeRobotEnv, entry_point="csrl_envs.coffee:make_coffee", max_episode_steps=200,
+        optimum=14.18, exact_optimum=coffee_optimum, optimality_gap=coffee_gap,
+        # m=1 in a stochastic domain learns each pair from one sample, so CSRL's defaults are not optimal
+        # here: seed 0 ends 1.54 (10.9%) below after 10,000 steps; how m trades samples against model
+        # error: docs/stochastic.md (python -m csrl_envs.coffee_curves)
+        learn_steps=10_000, gap_tolerance=0.15 * 14.18,
     ),
     BundledEnv(
         "Taxi-v4", "gymnasium's taxi with the README's Get/Put hierarchy and its DBN (`csrl_envs.taxi.TaxiFeatures` for R-MAXQ)", "taxi",
