@@ -389,6 +389,51 @@ def optimality_gap(model: Any, env: gym.Env | None = None, relative: bool = Fals
     return gap / abs(optimum) if relative else gap
 
 
+#: The policies of :func:`coffee_hierarchy`'s tasks (each recursively optimal on its own features:
+#: to the office or the shop, then its action; ``serve`` offers the coffee until it is taken).
+TASK_POLICIES = {
+    "fetch_umbrella": lambda s: GO_OFFICE if s[LOCATION] > OFFICE else GET_UMBRELLA,
+    "fetch_coffee": lambda s: GO_SHOP if s[LOCATION] < SHOP else BUY_COFFEE,
+    "serve": lambda s: GO_OFFICE if s[LOCATION] > OFFICE else DELIVER_COFFEE,
+}
+_TASK_INPUT = {"fetch_umbrella": (UMBRELLA, 0), "fetch_coffee": (ROBOT_COFFEE, 0), "serve": (ROBOT_COFFEE, 1)}
+
+
+def hierarchy_optimum(env: gym.Env | None = None, horizon: int = MAX_EPISODE_STEPS) -> float:
+    """The best expected return from the start distribution (within ``horizon`` steps) of a
+    policy that :func:`coffee_hierarchy` can express: the root picks a task where none runs
+    (among those whose input holds), the task acts by its own policy (:data:`TASK_POLICIES`)
+    until its goal holds. What the hierarchy costs by itself (the root decides only when a task
+    ends, and a task sees only its own features), computed exactly by finite-horizon value
+    iteration over (state, running task) on :func:`coffee_mdp`."""
+    from sb3_csrl import tabular
+
+    mdp = coffee_mdp(env)
+    states = all_states()
+    n, tasks = len(states), list(TASK_POLICIES)
+    slots = [None, *tasks]  # the running task; None: the root decides
+    size = n * len(slots)
+    rows, cols, weights = [], [], []
+    reward = np.full(size * len(tasks), -np.inf)
+    for s, values in enumerate(states):
+        for k, running in enumerate(slots):
+            for j, task in enumerate(tasks):
+                feature, value = _TASK_INPUT[task]
+                if (running is None and values[feature] != value) or (running is not None and task != running):
+                    continue  # not applicable, or another task is running: the row stays -inf
+                row = (k * n + s) * len(tasks) + j
+                action = TASK_POLICIES[task](values)
+                reward[row] = mdp.reward[s, action]
+                for s2 in np.flatnonzero(mdp.go_on[s, action]):
+                    done = states[s2][_TASK_INPUT[task][0]] != _TASK_INPUT[task][1]  # the task's goal holds
+                    rows.append(row)
+                    cols.append((0 if done else 1 + j) * n + s2)
+                    weights.append(mdp.go_on[s, action, s2])
+    matrix = tabular.transition_matrix(np.array(rows), np.array(cols), np.array(weights), (size * len(tasks), size))
+    values = tabular.value_iteration(tabular.choice_mdp(reward, matrix, len(tasks)), tol=None, max_sweeps=int(horizon))[0]
+    return float(mdp.initial @ values[:n])
+
+
 # -- what the env carries ----------------------------------------------------------------------
 
 

@@ -13,13 +13,14 @@ print the same numbers. The docs page *Stochastic domains and choosing m* shows 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from .coffee import REWARD_DELIVERED, all_states, optimal_mean_return, policy_return
+from .coffee import REWARD_DELIVERED, all_states, hierarchy_optimum, optimal_mean_return, policy_return
 #: The rows of the curves: name -> (hierarchy: the env's or the flat default, parent learning).
 CONFIGS = {
     "flat": ("flat", False),
@@ -31,6 +32,7 @@ DEFAULT_CONFIGS = ("flat", "hierarchy", "hierarchy_parents")
 #: Step budget per m (more samples a pair need more steps); ``--steps`` sets one budget for all.
 DEFAULT_BUDGETS = {1: 10_000, 2: 15_000, 5: 25_000, 10: 40_000, 20: 60_000}
 DEFAULT_M = (1, 5, 20)
+DEFAULT_SEEDS = 2
 CHECKPOINTS = 10  # evaluations per run, evenly spaced
 
 
@@ -93,12 +95,12 @@ def curves_table(runs: list[dict[str, Any]]) -> str:
         steps = [s for s, _ in of_m[0]["curve"]]
         shown = steps[1::2] if len(steps) > 5 else steps
         lines.append(f"m={m}: % below the optimum, median [min, max] over {len({r['seed'] for r in of_m})} seeds")
-        lines.append(f"  {'steps':18}" + "".join(f"{s:>20,}" for s in shown)
+        lines.append(f"  {'steps':18}" + "".join(f"{s:>24,}" for s in shown)
                      + f"{'explore':>9}{'known':>7}{'raises':>7}{'pruned':>7}{'s/run':>7}")
         for config in [c for c in CONFIGS if any(r["config"] == c for r in of_m)]:
             rs = [r for r in of_m if r["config"] == config]
             cells = [_cell([dict(r["curve"])[s] for r in rs]) for s in shown]
-            lines.append(f"  {config:18}" + "".join(f"{c:>20}" for c in cells)
+            lines.append(f"  {config:18}" + "".join(f"{c:>24}" for c in cells)
                          + f"{np.median([r['exploring'] for r in rs]):9.1f}"
                          + f"{np.median([r['known_fraction'] for r in rs]):7.2f}"
                          + f"{np.median([r['threshold_raises'] for r in rs]):7.0f}"
@@ -109,15 +111,20 @@ def curves_table(runs: list[dict[str, Any]]) -> str:
 
 
 def plot_curves(runs: list[dict[str, Any]], path: str) -> None:
-    """A PNG of the curves: one panel per m, the median over seeds per configuration."""
+    """A PNG of the curves: a panel per m, the median over seeds per configuration with the
+    seeds' range shaded, and the hierarchy's own cost (its best policy, :func:`~csrl_envs.coffee.hierarchy_optimum`) dotted."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     ms = sorted({r["m"] for r in runs})
-    fig, axes = plt.subplots(1, len(ms), figsize=(4.2 * len(ms), 3.4), squeeze=False)
-    for ax, m in zip(axes[0], ms):
+    columns = min(3, len(ms))
+    rows = -(-len(ms) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4.4 * columns, 3.3 * rows), squeeze=False)
+    own = hierarchy_cost()
+    for ax, m in zip(axes.flat, ms):
         for config in CONFIGS:
             rs = [r for r in runs if r["m"] == m and r["config"] == config]
             if not rs:
@@ -126,16 +133,29 @@ def plot_curves(runs: list[dict[str, Any]], path: str) -> None:
             gaps = np.array([[g for _, g in r["curve"]] for r in rs])
             line, = ax.plot(steps, np.median(gaps, axis=0), label=config, marker="o", markersize=3)
             ax.fill_between(steps, gaps.min(axis=0), gaps.max(axis=0), color=line.get_color(), alpha=0.15)
+        ax.axhline(own, color="grey", linewidth=1, linestyle=":", label="the hierarchy's best policy")
         ax.set_title(f"m = {m}")
         ax.set_xlabel("env steps")
         ax.set_yscale("symlog", linthresh=10)
-        ax.axhline(0, color="black", linewidth=0.8, linestyle="--")
+        ax.set_ylim(0, None)
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("% below the optimum (deployment policy, exact)")
-    axes[0][-1].legend(fontsize=8)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("% below the optimum")
+    for ax in list(axes.flat)[len(ms):]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    (list(axes.flat)[len(ms)] if len(ms) < axes.size else axes.flat[0]).legend(handles, labels, loc="center", fontsize=9)
+    fig.suptitle("CSRL/Coffee-v0: the deployment policy's exact % below the optimum (median and range over seeds)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def hierarchy_cost() -> float:
+    """The % below the optimum of the best policy the env's hierarchy expresses."""
+    optimum = optimal_mean_return()
+    return 100.0 * (optimum - hierarchy_optimum()) / abs(optimum)
 
 
 def _int_list(text: str) -> list[int]:
@@ -154,12 +174,13 @@ def main(argv: list[str] | None = None) -> None:
         prog="python -m csrl_envs.coffee_curves",
         description="CSRL on CSRL/Coffee-v0: the deployment policy's (predict, deterministic=True) exact % below the "
                     "optimum against env steps, for several m, flat against the hierarchy, with and without parent learning.")
-    parser.add_argument("--m", type=_int_list, default=list(DEFAULT_M), help="thresholds m (default 1,5,20)")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (default 3)")
+    parser.add_argument("--m", type=_int_list, default=list(DEFAULT_M), help=f"thresholds m (default {','.join(map(str, DEFAULT_M))})")
+    parser.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help=f"seeds 0..N-1 (default {DEFAULT_SEEDS})")
     parser.add_argument("--configs", default=",".join(DEFAULT_CONFIGS), help=f"comma-separated, of {list(CONFIGS)}")
     parser.add_argument("--steps", type=int, default=None,
                         help=f"env steps per run for every m (default per m: {DEFAULT_BUDGETS}, else 3000 m)")
     parser.add_argument("--plot", default=None, metavar="PNG", help="also draw the curves into this file")
+    parser.add_argument("--json", default=None, metavar="PATH", help="also write every run's curve and figures as JSON")
     args = parser.parse_args(argv)
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     unknown = [c for c in configs if c not in CONFIGS]
@@ -171,7 +192,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--steps must be at least {CHECKPOINTS}, got {args.steps}")
     optimum = optimal_mean_return()
     print(f"CSRL/Coffee-v0: optimal mean return {optimum:.4f} (exact, 200-step limit); the deployment policy's exact "
-          f"return from the 24 starts, every {CHECKPOINTS}th of each run", flush=True)
+          f"return from the 24 starts, every {CHECKPOINTS}th of each run; the hierarchy's best policy "
+          f"{hierarchy_optimum():.4f} ({hierarchy_cost():.1f}% below)", flush=True)
     runs = []
     start = time.perf_counter()
     for m in args.m:
@@ -184,6 +206,10 @@ def main(argv: list[str] | None = None) -> None:
                       f"({run['seconds']:.1f} s)", flush=True)
     print(f"\n{len(runs)} runs in {time.perf_counter() - start:.0f} s\n")
     print(curves_table(runs))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(runs, f, indent=1)
+        print(f"runs: {args.json}")
     if args.plot:
         plot_curves(runs, args.plot)
         print(f"figure: {args.plot}")

@@ -16,7 +16,8 @@ from gymnasium.utils.env_checker import check_env
 import csrl_envs  # noqa: F401  (registers the environments)
 from csrl_envs import coffee, coffee_curves
 from csrl_envs.coffee import (
-    ACTION_NAMES, FEATURES, NVEC, CoffeeRobotEnv, all_states, coffee_dbn, coffee_hierarchy, coffee_mdp, optimal_mean_return,
+    ACTION_NAMES, FEATURES, NVEC, CoffeeRobotEnv, all_states, coffee_dbn, coffee_hierarchy, coffee_mdp, hierarchy_optimum,
+    optimal_mean_return,
     optimality_gap, policy_return, transition,
 )
 from sb3_csrl import CSRL
@@ -153,6 +154,19 @@ def test_the_optimum_beats_simple_policies_and_is_attained():
     for _ in range(5000):
         v = (mdp.reward + mdp.go_on @ v).max(axis=1)
     assert mdp.initial @ v == pytest.approx(optimum, abs=1e-6)
+
+
+def test_the_hierarchy_s_best_policy_lies_between():
+    """The best policy the hierarchy expresses: no better than the optimum, no worse than the two
+    simple policies it can express (coffee then serve; umbrella, coffee, serve)."""
+    best = hierarchy_optimum()
+    s = all_states()
+    naive = naive_policy()
+    umbrella_first = np.where((s[:, 2] == 0) & (s[:, 4] == 0), np.where(s[:, 0] > 0, GO_OFFICE, GET_UMBRELLA), naive)
+    assert max(policy_return(naive), policy_return(umbrella_first)) < best < optimal_mean_return()
+    assert best == pytest.approx(14.0199, abs=1e-4)
+    certain = CoffeeRobotEnv(slip=0.0, rain_change=0.0, wish_change=0.0)  # nothing changes by itself: no cost
+    assert hierarchy_optimum(certain) == pytest.approx(optimal_mean_return(certain))
 
 
 def test_the_rain_decides_whether_to_take_the_umbrella():
