@@ -169,11 +169,18 @@ def test_the_hierarchy_s_best_policy_lies_between():
     assert hierarchy_optimum(certain) == pytest.approx(optimal_mean_return(certain))
 
 
-def test_the_rain_decides_whether_to_take_the_umbrella():
+def test_the_rain_decides_the_optimal_policy():
+    """In the street without the umbrella the robot turns back for it in dry weather (rain may
+    come) but walks on in the rain (it is wet already); with coffee at the shop it waits out the rain."""
     mdp = coffee_mdp()
     greedy = (mdp.reward + mdp.go_on @ mdp.finite_horizon_values(200)).argmax(axis=1)
-    at_office = {raining: greedy[np.ravel_multi_index(state(raining=raining), NVEC)] for raining in (0, 1)}
-    assert at_office == {0: GO_SHOP, 1: GET_UMBRELLA}
+
+    def act(**features):
+        return greedy[np.ravel_multi_index(state(**features), NVEC)]
+
+    assert [act(location=2, raining=r) for r in (0, 1)] == [GO_OFFICE, GO_SHOP]
+    assert [act(location=5, robot_coffee=1, raining=r) for r in (0, 1)] == [GO_OFFICE, GO_SHOP]  # go_shop at the shop: wait
+    assert act(location=0) == GET_UMBRELLA
 
 
 # -- gymnasium semantics and bad input ------------------------------------------------------------
