@@ -57,6 +57,7 @@ def _stored(out) -> list[str]:
     return sorted(os.path.relpath(os.path.join(root, f), out / "runs") for root, _, files in os.walk(out / "runs") for f in files)
 
 
+@pytest.mark.slow
 def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, monkeypatch, capsys):
     make_model = runs_module.make_model
 
@@ -76,6 +77,7 @@ def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, monkeypatch, 
     assert not (tmp_path / "errors" / "fig6" / "csrl" / "PickupPlace" / "seed1.txt").exists()
 
 
+@pytest.mark.slow
 def test_ray_gives_the_table_local_workers_give(tiny, tmp_path):
     """Two of the tiny grid's runs on Ray (each in a fresh Ray worker: a worker's start, with
     torch, is most of the test's time) against the same runs run locally."""

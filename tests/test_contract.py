@@ -114,7 +114,7 @@ def test_save_load_round_trip(trained, tmp_path):
     np.testing.assert_array_equal(loaded.predict(states)[0], trained.predict(states)[0])
 
 
-CONTINUATIONS = [(cls, ENV_ID) for cls in ALGORITHMS] + [
+CONTINUATIONS = [(cls, ENV_ID) if cls is not RMAXQ else pytest.param(cls, ENV_ID, marks=pytest.mark.slow) for cls in ALGORITHMS] + [
     (CSRL, "CSRL/PickupPlace2-v0"),  # task selection by simulation: a loaded model's cache starts empty
     (CSRL, "CSRL/Household-v0"),  # Multi-CSRL
 ]

@@ -70,7 +70,8 @@ def test_pairs_seen_fewer_than_m_times_use_what_was_seen():
 
 
 @pytest.mark.parametrize(
-    "cls", [CSRL, pytest.param(FactoredRMAX, marks=pytest.mark.slow), pytest.param(FactoredEpsilonGreedy, marks=pytest.mark.slow), RMAXQ],
+    "cls", [CSRL, pytest.param(FactoredRMAX, marks=pytest.mark.slow), pytest.param(FactoredEpsilonGreedy, marks=pytest.mark.slow),
+            pytest.param(RMAXQ, marks=pytest.mark.slow)],
     ids=lambda c: c.__name__,
 )
 def test_the_deployment_policy_earns_at_least_the_exploring_one(cls):

@@ -344,7 +344,8 @@ def test_a_pseudo_reward_needs_a_goal():
 # -- R-MAXQ: Dietterich's pseudo-reward ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize("shaped", [True, pytest.param(False, marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("shaped", [True, False])
 def test_rmaxq_needs_a_pseudo_reward_where_only_the_delivery_pays(shaped):
     """Sparse pickup and place, m=1: with a pseudo-reward of 1 on each navigate_t and on get,
     R-MAXQ's deployment policy is exactly optimal on the dense model after 6,000 steps (3,000 on

@@ -78,7 +78,15 @@ def readme_env_rows() -> list[tuple[str, str | None]]:
     return [(env_id, wrapper or None) for env_id, wrapper in rows]
 
 
-@pytest.mark.parametrize(("env_id", "wrapper"), readme_env_rows())
+def _marked(rows):
+    """The rows, those of envs whose model takes long to build (the registry's ``slow_predict``) marked slow."""
+    from csrl_envs.registry import BUNDLED_ENVS
+
+    slow = {e.id for e in BUNDLED_ENVS if e.slow_predict}
+    return [pytest.param(*row, marks=pytest.mark.slow) if row[0] in slow else row for row in rows]
+
+
+@pytest.mark.parametrize(("env_id", "wrapper"), _marked(readme_env_rows()))
 def test_every_id_of_the_readme_env_table_trains(tmp_path, capsys, short_exact_evaluation, env_id, wrapper):
     """The README's ``Taxi-v4`` row names its wrapper in rl-zoo's dotted spelling; ``--wrapper`` takes it."""
     train(tmp_path, "--env", env_id, *(["--wrapper", wrapper] if wrapper else []), timesteps=50)

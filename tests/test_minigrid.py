@@ -59,6 +59,7 @@ def test_the_wrapper_is_a_gymnasium_env(exact):
     HierarchyWrapper(env, doorkey_hierarchy(env))  # the hierarchy agrees with the spaces
 
 
+@pytest.mark.slow
 def test_the_hierarchy_solves_doorkey_from_every_start(exact):
     """CSRL with the hierarchy: the deployment and the exploring policy are optimal from every
     start within 3,000 steps (both about 550 on seeds 0-2); without goal-directed ties (the

@@ -57,7 +57,7 @@ def test_the_event_file_has_training_evaluation_and_csrl_scalars(trained):
         assert tag in tags, tag
 
 
-@pytest.mark.parametrize("vec_env", ["dummy", "subproc"])
+@pytest.mark.parametrize("vec_env", ["dummy", pytest.param("subproc", marks=pytest.mark.slow)])
 def test_training_with_four_envs(tmp_path, vec_env):
     """rl-zoo's ``n_envs: 4`` (from ``-params``): one model learns from the four envs' steps, with
     rl-zoo's evaluation and checkpoints (their frequencies divided by ``n_envs``, as rl-zoo does)."""
