@@ -2,6 +2,9 @@
 #   make demo   train CSRL on CSRL/PickupPlace-v0 and show the result
 #   make test   run the test suite (fast by default; `make test-all` adds the slow ones)
 #   make docs   build the documentation site into docs/_build/html (warnings are errors)
+# Each target installs only what its job needs (an extra of pyproject.toml) into the one .venv:
+# `make demo` the package and matplotlib, `make test` the test extra, `make docs` the docs extra,
+# `make benchmark` the benchmark extra, `make dev` every extra.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -11,7 +14,7 @@ BIN := $(VENV)/bin
 #   make demo TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 TORCH_INDEX_URL ?=
 
-.PHONY: demo test test-all docs benchmark bench-speed bench-speed-check clean
+.PHONY: demo test test-all docs benchmark bench-speed bench-speed-check dev clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -19,34 +22,38 @@ $(BIN)/activate:
 	# torch first, pinned, so that the project's install below finds it in place.
 	$(BIN)/pip install torch==2.13.0 $(if $(TORCH_INDEX_URL),--index-url $(TORCH_INDEX_URL))
 
-$(VENV)/.installed: $(BIN)/activate pyproject.toml
-	$(BIN)/pip install -e ".[dev]"
+# One stamp per extra, remade when pyproject.toml changes; installing one extra keeps the others.
+$(VENV)/.installed-%: $(BIN)/activate pyproject.toml
+	$(BIN)/pip install -e ".[$*]"
 	touch $@
 
-demo: $(VENV)/.installed
+demo: $(VENV)/.installed-plot
 	$(BIN)/csrl-train --env CSRL/PickupPlace-v0 --timesteps 50000 --tensorboard-log runs --out results
 
 # -n auto: one pytest worker per core (pytest-xdist); a bare `pytest` runs in one process.
-test: $(VENV)/.installed
+test: $(VENV)/.installed-test
 	$(BIN)/python -m pytest -n auto
 
-test-all: $(VENV)/.installed
+test-all: $(VENV)/.installed-test
 	$(BIN)/python -m pytest -n auto -m "slow or not slow"
 
-docs: $(VENV)/.installed
+docs: $(VENV)/.installed-docs
 	$(BIN)/sphinx-build -W --keep-going -b html docs docs/_build/html
 
-benchmark: $(VENV)/.installed
+benchmark: $(VENV)/.installed-benchmark
 	$(BIN)/csrl-benchmark --suite fig6 --seeds 10 --workers 2
 
 # CSRL's learn against stepping the env with random actions (make_vec_env), CPU time per step
-bench-speed: $(VENV)/.installed
+bench-speed: $(VENV)/.installed-plot
 	$(BIN)/python -m sb3_csrl.benchmark.speed
 
 # CI's guard: the median ratio of two seeds at most MAX_SPEED_RATIO (measured in one run: see the README)
 MAX_SPEED_RATIO ?= 6.0
-bench-speed-check: $(VENV)/.installed
+bench-speed-check: $(VENV)/.installed-plot
 	$(BIN)/python -m sb3_csrl.benchmark.speed --seeds 1,2 --max-ratio $(MAX_SPEED_RATIO)
+
+# every extra: the tests, the docs, the benchmark, rl-zoo and Ray
+dev: $(VENV)/.installed-dev
 
 clean:
 	rm -rf $(VENV) runs results .pytest_cache *.egg-info docs/_build docs/_generated
