@@ -21,6 +21,7 @@ import numpy as np
 from gymnasium import spaces, utils
 
 from .exact import TabularMDP
+from .state_env import FeatureVectorEnv
 from .render import DONE, OUTLINE, PENDING, RENDER_MODES, ROBOT, Grid, check_render_mode, draw_robot, fill_rect, render
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -111,7 +112,7 @@ def transition(state: Any, action: int, slip: float = 0.1, rain_change: float = 
     return [(p, nxt, reward, terminated) for nxt, p in out.items()]
 
 
-class CoffeeRobotEnv(gym.Env):
+class CoffeeRobotEnv(FeatureVectorEnv):
     """
     A robot fetches coffee from the shop down the street for a user whose wish comes and goes, in
     weather that changes by itself.
@@ -245,21 +246,16 @@ class CoffeeRobotEnv(gym.Env):
 
     def set_state(self, state: Any) -> None:
         """Set the state from a feature vector (checked against the observation space)."""
-        values = np.asarray(state, dtype=np.int64).reshape(-1)
-        if values.shape != (len(NVEC),) or not self.observation_space.contains(values):
-            raise ValueError(f"invalid state {state!r}: must lie in {self.observation_space}")
-        self._state[:] = values
+        self._state[:] = self._checked(state)
+
+    def _draw_start(self, rng: np.random.Generator) -> None:
+        """A uniform location, rain and wish; no umbrella, dry, no coffee."""
+        self.set_state([int(rng.integers(N_LOCATIONS)), int(rng.integers(2)), 0, 0, 0, int(rng.integers(2))])
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Draw a start state (or use ``options["state"]``) and return ``(obs, {})``."""
-        super().reset(seed=seed)
-        if options is not None and options.get("state") is not None:
-            self.set_state(options["state"])
-        else:
-            rng = self.np_random
-            self.set_state([int(rng.integers(N_LOCATIONS)), int(rng.integers(2)), 0, 0, 0, int(rng.integers(2))])
-        self.last_action = self.last_reward = None
-        return self._state.copy(), {}
+        self.last_reward = None
+        return super().reset(seed=seed, options=options)
 
     def step(self, action):
         """One step, drawn from :func:`transition`; returns ``(obs, reward, terminated, False, {})``."""

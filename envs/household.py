@@ -27,6 +27,7 @@ from .render import (
     fill_rect,
     render,
 )
+from .state_env import FeatureVectorEnv
 
 if TYPE_CHECKING:  # pragma: no cover
     from sb3_csrl.hierarchy import Hierarchy
@@ -353,7 +354,7 @@ def _spot_values(dist: np.ndarray) -> np.ndarray:
     return w
 
 
-class HouseholdEnv(gym.Env):
+class HouseholdEnv(FeatureVectorEnv):
     """
     A household robot navigates a four-room house to do ten chores.
 
@@ -561,9 +562,7 @@ class HouseholdEnv(gym.Env):
     def set_state(self, state: Any) -> None:
         """Set the state from a feature vector ``[cell, orientation, *flags]`` (checked: in the
         space, and the cell is free)."""
-        values = np.asarray(state, dtype=np.int64).reshape(-1)
-        if values.shape != (len(NVEC),) or not self.observation_space.contains(values):
-            raise ValueError(f"invalid state {state!r}: must lie in {self.observation_space}")
+        values = self._checked(state)
         if BLOCKED[values[0]]:
             raise ValueError(f"invalid state {state!r}: cell {cell_xy(values[0])} is a wall or door")
         self._pair = pair_index(values[0], values[1])
@@ -571,19 +570,12 @@ class HouseholdEnv(gym.Env):
         self._n_done = sum(self._flags)
         self._state[:] = values
 
-    # -- gymnasium API -------------------------------------------------------------------
+    def _draw_start(self, rng: np.random.Generator) -> None:
+        """A uniform free cell and orientation, no chore done."""
+        cell = int(FREE_CELLS[rng.integers(len(FREE_CELLS))])
+        self.set_state([cell, int(rng.integers(N_ORIENTATIONS))] + [0] * N_TASKS)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Sample a start state (or use ``options["state"]``) and return ``(obs, {})``."""
-        super().reset(seed=seed)
-        if options is not None and options.get("state") is not None:
-            self.set_state(options["state"])
-        else:
-            rng = self.np_random
-            cell = int(FREE_CELLS[rng.integers(len(FREE_CELLS))])
-            self.set_state([cell, int(rng.integers(N_ORIENTATIONS))] + [0] * N_TASKS)
-        self.last_action = None
-        return self._state.copy(), {}
+    # -- gymnasium API (reset: FeatureVectorEnv's) -----------------------------------------
 
     def step(self, action):
         """Apply one action; returns ``(obs, reward, terminated, truncated=False, {})``."""

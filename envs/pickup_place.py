@@ -12,6 +12,7 @@ import numpy as np
 from gymnasium import spaces, utils
 
 from .exact import ExactModel
+from .state_env import FeatureVectorEnv
 from .render import (
     DESTINATION,
     FLOOR,
@@ -244,7 +245,7 @@ def draw_pickup_place(robot: int, objects: list[tuple[int, int, int]], strip: bo
     return img
 
 
-class PickupPlaceEnv(gym.Env):
+class PickupPlaceEnv(FeatureVectorEnv):
     """
     A robot moves on a 10x10 grid to pick up an object at one landmark and put it down at another.
 
@@ -405,27 +406,17 @@ class PickupPlaceEnv(gym.Env):
 
     def set_state(self, state: Any) -> None:
         """Set the state from a feature vector ``[robot, object, held, destination]`` (checked against the space)."""
-        values = np.asarray(state, dtype=np.int64).reshape(-1)
-        if values.shape != (4,) or not self.observation_space.contains(values):
-            raise ValueError(f"invalid state {state!r}: must lie in {self.observation_space}")
-        self.robot, self.object, self.held, self.destination = (int(v) for v in values)
+        self.robot, self.object, self.held, self.destination = (int(v) for v in self._checked(state))
 
-    # -- gymnasium API -------------------------------------------------------------------
+    def _draw_start(self, rng: np.random.Generator) -> None:
+        """A uniform cell, object landmark and destination (another landmark); nothing held."""
+        self.robot = int(rng.integers(N_CELLS))
+        self.object = int(rng.integers(len(LANDMARKS)))
+        dest = int(rng.integers(len(LANDMARKS) - 1))
+        self.destination = dest + (dest >= self.object)  # uniform over the other 7 landmarks
+        self.held = 0
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Sample a start state (or use ``options["state"]``) and return ``(obs, {})``."""
-        super().reset(seed=seed)
-        if options is not None and options.get("state") is not None:
-            self.set_state(options["state"])
-        else:
-            rng = self.np_random
-            self.robot = int(rng.integers(N_CELLS))
-            self.object = int(rng.integers(len(LANDMARKS)))
-            dest = int(rng.integers(len(LANDMARKS) - 1))
-            self.destination = dest + (dest >= self.object)  # uniform over the other 7 landmarks
-            self.held = 0
-        self.last_action = None
-        return self._obs(), {}
+    # -- gymnasium API (reset: FeatureVectorEnv's) -----------------------------------------
 
     def step(self, action):
         """Apply one action; returns ``(obs, reward, terminated, truncated=False, {})``."""

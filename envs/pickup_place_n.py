@@ -44,6 +44,7 @@ from .pickup_place import (
     map_position,
 )
 from .render import RENDER_MODES, check_render_mode, render
+from .state_env import FeatureVectorEnv
 
 if TYPE_CHECKING:  # pragma: no cover
     from sb3_csrl.hierarchy import Hierarchy
@@ -113,7 +114,7 @@ ROBOT_LANDMARK_DIST = DIST[:, LANDMARK_CELLS]
 LANDMARK_DIST = DIST[np.ix_(LANDMARK_CELLS, LANDMARK_CELLS)]
 
 
-class PickupPlaceNEnv(gym.Env):
+class PickupPlaceNEnv(FeatureVectorEnv):
     """
     A robot moves on a 10x10 grid to carry ``n`` objects, each from its landmark to its own destination.
 
@@ -288,24 +289,15 @@ class PickupPlaceNEnv(gym.Env):
 
     def set_state(self, state: Any) -> None:
         """Set the state from a feature vector ``[robot, object_1, status_1, destination_1, ...]`` (checked)."""
-        values = np.asarray(state, dtype=np.int64).reshape(-1)
-        if values.shape != (1 + 3 * self.n_objects,) or not self.observation_space.contains(values):
-            raise ValueError(f"invalid state {state!r}: must lie in {self.observation_space}")
-        self._state = [int(v) for v in values]
+        self._state = [int(v) for v in self._checked(state)]
         self._undelivered = sum(s != DELIVERED for s in self._state[2::3])
 
-    # -- gymnasium API -------------------------------------------------------------------
+    def _draw_start(self, rng: np.random.Generator) -> None:
+        """One of :func:`sample_start_states` (no object delivered)."""
+        self._state = sample_start_states(self.n_objects, 1, rng)[0].tolist()
+        self._undelivered = self.n_objects
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Sample a start state (or use ``options["state"]``) and return ``(obs, {})``."""
-        super().reset(seed=seed)
-        if options is not None and options.get("state") is not None:
-            self.set_state(options["state"])
-        else:
-            self._state = sample_start_states(self.n_objects, 1, self.np_random)[0].tolist()
-            self._undelivered = self.n_objects
-        self.last_action = None
-        return self._obs(), {}
+    # -- gymnasium API (reset: FeatureVectorEnv's) -----------------------------------------
 
     def step(self, action):
         """Apply one action; returns ``(obs, reward, terminated, truncated=False, {})``."""
