@@ -10,7 +10,9 @@ its parent). A failed simulation makes the pair fictitious (``R = R_max``, ``P(s
 worth ``v_max``), so the agent goes and executes that task to explore it.
 
 Algorithm 2 is two pure steps here: :func:`construct_smdp` (the box, breadth-first, with an
-expansion :class:`Budget`) and :func:`solve_smdp` (its value iteration). :class:`TaskSelection`
+expansion :class:`Budget`) and :func:`solve_smdp` (its value iteration). The learner builds the
+same SMDP with :func:`construct_indexed`, a numba kernel over interned state ids
+(:class:`StateIndex`) and cached rows (:class:`RowTable`). :class:`TaskSelection`
 feeds them the outcomes of one :class:`OutcomeCache` (its rules are stated there), checked
 against the model's epoch (:attr:`FactoredModel.epoch`); a query (``predict``) reads that
 cache through a :class:`QueryOverlay` and never writes it. How a parent picks its child is
@@ -29,6 +31,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
+from numba import njit
 
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, Task, condition_mask
@@ -108,25 +111,36 @@ ApplicableFn = Callable[[list[State]], "list[tuple[np.ndarray, bool]]"]
 
 
 class SMDP:
-    """A constructed task-selection SMDP: states (``index``), one row per (state, child)
-    with its mean return, sparse edges (row -> next state, weight ``E[gamma^tau]``), and
-    the frontier (states left unexpanded). Rows are grouped by state, in state order."""
+    """A constructed task-selection SMDP: states (``states``, in index order; ``index`` maps each
+    to its position), one row per (state, child) with its mean return, sparse edges (row -> next
+    state, weight ``E[gamma^tau]``), and the frontier (states left unexpanded). Rows are grouped
+    by state, in state order. :func:`construct_smdp` fills lists; :func:`construct_indexed`
+    arrays (and ``ids``: each state's id in the parent's :class:`StateIndex`)."""
 
     def __init__(self, start: State) -> None:
-        self.index: dict[State, int] = {start: 0}
-        self.row_state: list[int] = []
-        self.row_child: list[int] = []
-        self.row_failed: list[bool] = []
-        self.row_const: list[float] = []
-        self.edge_row: list[int] = []
-        self.edge_target: list[int] = []
-        self.edge_weight: list[float] = []
-        self.frontier: list[int] = []
+        self.states: list[State] = [start]
+        self._index: dict[State, int] | None = {start: 0}
+        self.ids: np.ndarray | None = None
+        self.row_state: Sequence[int] = []
+        self.row_child: Sequence[int] = []
+        self.row_failed: Sequence[bool] = []
+        self.row_const: Sequence[float] = []
+        self.edge_row: Sequence[int] = []
+        self.edge_target: Sequence[int] = []
+        self.edge_weight: Sequence[float] = []
+        self.frontier: Sequence[int] = []
+
+    @property
+    def index(self) -> dict[State, int]:
+        """State -> its position (built on first use where the construction did not keep one)."""
+        if self._index is None:
+            self._index = dict(zip(self.states, range(len(self.states))))
+        return self._index
 
     def ends(self) -> np.ndarray:
         """Mask over states: the SMDP ends there (no applicable child, or the parent's goal)."""
-        ends = np.ones(len(self.index), dtype=bool)
-        ends[self.frontier] = False
+        ends = np.ones(len(self.states), dtype=bool)
+        ends[np.asarray(self.frontier, dtype=np.int64)] = False
         ends[np.asarray(self.row_state, dtype=np.int64)] = False
         return ends
 
@@ -169,11 +183,556 @@ def construct_smdp(start: State, outcome_fn: OutcomeFn, applicable_fn: Applicabl
                     j = index.get(t)
                     if j is None:  # s' is new (line 4, when it is dequeued)
                         j = index[t] = len(index)
+                        smdp.states.append(t)
                         next_layer.append(t)  # line 15: state_queue.enqueue(s')
                     smdp.edge_row.append(r)
                     smdp.edge_target.append(j)
                     smdp.edge_weight.append(w)
         layer = next_layer
+    return smdp
+
+
+# -- Algorithm 2 over interned states: the learner's construction --------------------------------
+
+_EMPTY = np.iinfo(np.int64).min  # an unused slot of a row table's key map
+
+
+class StateArrays(NamedTuple):
+    """A :class:`StateIndex` as the kernels read it: the states' features and an open-addressing
+    map from a state to its id."""
+
+    digits: np.ndarray  # int64 [capacity, n_features]: the state of each id
+    slots: np.ndarray  # int64 [2^k]: an id, or -1 (empty); at most half full
+    count: np.ndarray  # int64 [1]: ids in use
+
+
+@njit(cache=True)
+def _state_slot(states, row):
+    """The slot holding ``row``'s id, or the empty slot where it would go; and the id (-1: none)."""
+    h = 1469598103934665603
+    for v in row:
+        h = (h ^ v) * 1099511628211
+    mask = len(states.slots) - 1
+    s = (h ^ (h >> 29)) & mask
+    n = len(row)
+    while True:
+        sid = states.slots[s]
+        if sid < 0:
+            return s, -1
+        same = True
+        for f in range(n):
+            if states.digits[sid, f] != row[f]:
+                same = False
+                break
+        if same:
+            return s, sid
+        s = (s + 1) & mask
+
+
+@njit(cache=True)
+def _intern_state(states, row):
+    """The id of ``row`` (a new one if it is new; the caller leaves room for it)."""
+    s, sid = _state_slot(states, row)
+    if sid < 0:
+        sid = states.count[0]
+        states.digits[sid] = row
+        states.slots[s] = sid
+        states.count[0] = sid + 1
+    return sid
+
+
+@njit(cache=True)
+def _rehash(digits, count, slots):
+    """Fill the empty map ``slots`` with the ids below ``count``."""
+    states = StateArrays(digits, slots, np.array([0], dtype=np.int64))
+    for sid in range(count):
+        s, _ = _state_slot(states, digits[sid])
+        slots[s] = sid
+
+
+class StateIndex:
+    """A parent's SMDP states interned as integer ids, with each id's applicability (the
+    children that can start there, the parent's goal holds): a pure memo of the states, shared
+    by the learner and queries, that :func:`construct_indexed` and every :class:`RowTable` refer
+    to by id. Its bound is :class:`OutcomeCache`'s (``generation`` counts its clearings)."""
+
+    def __init__(self, selection: TaskSelection, n_features: int, n_children: int) -> None:
+        self.selection = selection  # computes the masks
+        self.arrays = StateArrays(np.zeros((64, n_features), dtype=np.int64), np.full(128, -1, dtype=np.int64), np.zeros(1, dtype=np.int64))
+        self.applicable = np.zeros((64, n_children), dtype=bool)
+        self.finished = np.zeros(64, dtype=bool)
+        self.masked = 0  # ids below this have their masks
+        self.generation = 0
+        self.active = 0  # constructions under way (the index is never cleared during one)
+
+    def __len__(self) -> int:
+        return int(self.arrays.count[0])
+
+    def bound(self, max_entries: int) -> None:
+        """Clear the index whole (and with it, through ``generation``, every row table) if it
+        holds more than ``max_entries`` states and no construction is under way."""
+        if len(self) > max_entries and not self.active:
+            self.arrays.slots.fill(-1)
+            self.arrays.count[0] = 0
+            self.masked = 0
+            self.generation += 1
+
+    def room(self, extra: int) -> StateArrays:
+        """The arrays, grown (and rehashed) to take ``extra`` more states."""
+        a = self.arrays
+        need = int(a.count[0]) + extra
+        if need > len(a.digits) or 2 * need > len(a.slots):
+            n = int(a.count[0])
+            digits = a.digits
+            if need > len(digits):
+                digits = np.zeros((max(need, 2 * len(digits)), digits.shape[1]), dtype=np.int64)
+                digits[:n] = a.digits[:n]
+            size = len(a.slots)
+            while 2 * need > size:
+                size *= 2
+            slots = np.full(size, -1, dtype=np.int64)
+            _rehash(digits, n, slots)
+            a = self.arrays = StateArrays(digits, slots, a.count)
+        return a
+
+    def intern(self, state: State) -> int:
+        """The id of ``state`` (a new one if it is new; its masks come with :meth:`fill`)."""
+        return int(_intern_state(self.room(1), np.asarray(state, dtype=np.int64)))
+
+    def find(self, state: State) -> int:
+        """The id of ``state``, -1 if it has none."""
+        return int(_state_slot(self.arrays, np.asarray(state, dtype=np.int64))[1])
+
+    def state(self, sid: int) -> State:
+        """The state of id ``sid``."""
+        return tuple(self.arrays.digits[sid].tolist())
+
+    def fill(self) -> None:
+        """Compute the masks of the ids that have none yet, in one vectorized call."""
+        n = len(self)
+        if self.masked == n:
+            return
+        if n > len(self.finished):
+            size = max(n, 2 * len(self.finished))
+            self.applicable = np.resize(self.applicable, (size, self.applicable.shape[1]))
+            self.finished = np.resize(self.finished, size)
+        arr = self.arrays.digits[self.masked : n]
+        self.applicable[self.masked : n] = self.selection.applicable(arr)
+        self.finished[self.masked : n] = self.selection.finished(arr)
+        self.masked = n
+
+
+class ChildArrays(NamedTuple):
+    """How the kernel keys a child's rows in one decision: by the projected state's mixed-radix
+    code where the child's outcome depends on its features alone, else by the state's id."""
+
+    projected: np.ndarray  # bool [children]
+    feat: np.ndarray  # int64 [children, n_features]: the child's features (the first ``n_feat``)
+    n_feat: np.ndarray  # int64 [children]
+    stride: np.ndarray  # int64 [children, n_features]: their mixed-radix strides
+    codable: np.ndarray  # bool [children]: the codes fit an int64 key (else keyed by id)
+
+
+class RowArrays(NamedTuple):
+    """A :class:`RowTable` as the construction kernel reads it."""
+
+    keys: np.ndarray  # int64 [2^k]: a row's key (:func:`_row_key`), or ``_EMPTY``; at most half full
+    vals: np.ndarray  # int64 [2^k]: the key's row, -1 if dropped
+    success: np.ndarray  # bool [rows]: succ of SimulateTask
+    reward: np.ndarray  # float64 [rows]: R(s, i) (``v_max`` where the simulation failed)
+    width: np.ndarray  # int64 [rows]: the child's features per target (0: all features, a full state)
+    dstart: np.ndarray  # int64 [rows]: the row's first value in ``digits``
+    start: np.ndarray  # int64 [rows]: the row's first target in ``weight`` ...
+    length: np.ndarray  # int64 [rows]: ... and its number of targets
+    digits: np.ndarray  # int64 [targets * width]: P(.|s, i)'s states (their values of ``width`` features) ...
+    weight: np.ndarray  # float64 [targets]: ... each weighted E[gamma^tau]
+    sizes: np.ndarray  # int64 [5]: rows, targets, digits, keys in use, live keys
+
+
+@njit(cache=True)
+def _row_key(sid, i, states, child):
+    """The key of (state ``sid``, child ``i``): as the store keys its outcome (the projected
+    state where the child is projected, else the full state, here its id)."""
+    n_children = len(child.projected)
+    if child.projected[i]:
+        code = 0
+        for f in range(child.n_feat[i]):
+            code += states.digits[sid, child.feat[i, f]] * child.stride[i, f]
+        return code * n_children + i
+    return -(sid * n_children + i) - 1
+
+
+@njit(cache=True)
+def _row_slot(keys, key):
+    """The slot holding ``key``, or the empty slot where it would go."""
+    mask = len(keys) - 1
+    h = key * 6364136223846793005
+    s = (h ^ (h >> 31)) & mask
+    while keys[s] != key and keys[s] != _EMPTY:
+        s = (s + 1) & mask
+    return s
+
+
+@njit(cache=True)
+def _put_row(rows, key, success, reward, width, digits, weights):
+    """Add a row under ``key`` (the caller leaves room); returns it."""
+    sizes = rows.sizes
+    r, t, d = sizes[0], sizes[1], sizes[2]
+    rows.success[r] = success
+    rows.reward[r] = reward
+    rows.width[r] = width
+    rows.dstart[r] = d
+    rows.start[r] = t
+    rows.length[r] = len(weights)
+    rows.digits[d : d + len(digits)] = digits
+    rows.weight[t : t + len(weights)] = weights
+    sizes[0], sizes[1], sizes[2] = r + 1, t + len(weights), d + len(digits)
+    s = _row_slot(rows.keys, key)
+    if rows.keys[s] == _EMPTY:
+        rows.keys[s] = key
+        sizes[3] += 1
+    if rows.vals[s] < 0:
+        sizes[4] += 1
+    rows.vals[s] = r
+    return r
+
+
+@njit(cache=True)
+def _rekey(keys, vals, new_keys, new_vals, renamed):
+    """Re-insert the live keys into the empty map (``renamed``: a row's new number, -1: drop it)."""
+    for s in range(len(keys)):
+        if keys[s] != _EMPTY and vals[s] >= 0 and renamed[vals[s]] >= 0:
+            slot = _row_slot(new_keys, keys[s])
+            new_keys[slot] = keys[s]
+            new_vals[slot] = renamed[vals[s]]
+
+
+def _empty_rows() -> RowArrays:
+    return RowArrays(
+        np.full(256, _EMPTY, dtype=np.int64), np.full(256, -1, dtype=np.int64), np.zeros(64, dtype=bool), np.zeros(64),
+        np.zeros(64, dtype=np.int64), np.zeros(64, dtype=np.int64), np.zeros(64, dtype=np.int64), np.zeros(64, dtype=np.int64),
+        np.zeros(1024, dtype=np.int64),
+        np.zeros(256), np.zeros(5, dtype=np.int64),
+    )
+
+
+class RowTable:
+    """One store's :class:`Row` per key of ConstructSMDP's reads (the projected state and the
+    child, as the store keys the outcome; a full state by its id): the store's outcome of the
+    pair, its targets as the store holds them, read from the store once and then by the kernel.
+    A row is a function of the store's outcome alone, so the table only ever drops rows: what it
+    drops is read again from the store (:class:`OutcomeCache` says when)."""
+
+    def __init__(self) -> None:
+        self.index: StateIndex | None = None
+        self.generation = -1
+        self.arrays = _empty_rows()
+        self.active = 0  # constructions under way (rows are then never renumbered)
+
+    def sync(self, index: StateIndex) -> RowArrays:
+        """Ready the table for a construction over ``index``: every row dropped if the index was
+        cleared, the pool compacted when mostly dropped rows."""
+        if self.index is not index or self.generation != index.generation:
+            self.index, self.generation = index, index.generation
+            self.arrays = _empty_rows()
+        elif not self.active and self.arrays.sizes[0] > 2 * self.arrays.sizes[4] + 4096:
+            self._compact()
+        return self.arrays
+
+    def _compact(self) -> None:
+        """Keep only the live rows, renumbered in pool order."""
+        a = self.arrays
+        n_rows = int(a.sizes[0])
+        live = a.vals[(a.keys != _EMPTY) & (a.vals >= 0)]
+        keep = np.zeros(n_rows, dtype=bool)
+        keep[live] = True
+        kept = np.flatnonzero(keep)
+        renamed = np.full(n_rows, -1, dtype=np.int64)
+        renamed[kept] = np.arange(len(kept))
+        lengths, widths = a.length[kept], a.width[kept]
+        t_src = np.repeat(a.start[kept] - (np.cumsum(lengths) - lengths), lengths) + np.arange(int(lengths.sum()))
+        spans = lengths * np.where(widths > 0, widths, self.index.arrays.digits.shape[1])
+        d_new = np.cumsum(spans) - spans
+        d_src = np.repeat(a.dstart[kept] - d_new, spans) + np.arange(int(spans.sum()))
+        size = 256
+        while 2 * len(kept) > size:
+            size *= 2
+        keys, vals = np.full(size, _EMPTY, dtype=np.int64), np.full(size, -1, dtype=np.int64)
+        _rekey(a.keys, a.vals, keys, vals, renamed)
+        n, t, d = len(kept), len(t_src), len(d_src)
+        self.arrays = RowArrays(
+            keys, vals, np.resize(a.success[kept], max(n, 64)), np.resize(a.reward[kept], max(n, 64)),
+            np.resize(widths, max(n, 64)), np.resize(d_new, max(n, 64)), np.resize(np.cumsum(lengths) - lengths, max(n, 64)), np.resize(lengths, max(n, 64)),
+            np.resize(a.digits[d_src], max(d, 1024)), np.resize(a.weight[t_src], max(t, 256)), np.array([n, t, d, n, n], dtype=np.int64),
+        )
+
+    def put(self, key: int, row: Row, width: int) -> int:
+        """Add the row under ``key``, its targets' values of the child's ``width`` features (0:
+        full states); returns it."""
+        a = self.arrays
+        digits = np.asarray(row.targets, dtype=np.int64).reshape(-1)
+        r, t, d, used = a.sizes[:4].tolist()
+        n = len(row.weights)
+        if r >= len(a.success) or t + n > len(a.weight) or d + len(digits) > len(a.digits) or 2 * (used + 1) > len(a.keys):
+            rows, pool, flat = max(2 * len(a.success), r + 1), max(2 * len(a.weight), t + n), max(2 * len(a.digits), d + len(digits))
+            a = a._replace(
+                success=np.resize(a.success, rows), reward=np.resize(a.reward, rows), width=np.resize(a.width, rows),
+                dstart=np.resize(a.dstart, rows), start=np.resize(a.start, rows), length=np.resize(a.length, rows), digits=np.resize(a.digits, flat), weight=np.resize(a.weight, pool),
+            )
+            if 2 * (used + 1) > len(a.keys):
+                keys, vals = np.full(2 * len(a.keys), _EMPTY, dtype=np.int64), np.full(2 * len(a.keys), -1, dtype=np.int64)
+                _rekey(a.keys, a.vals, keys, vals, np.arange(max(r, 1), dtype=np.int64))
+                live = int(((keys != _EMPTY) & (vals >= 0)).sum())
+                a.sizes[3], a.sizes[4] = live, live
+                a = a._replace(keys=keys, vals=vals)
+            self.arrays = a
+        return int(_put_row(a, key, row.success, row.reward, width, digits, np.asarray(row.weights, dtype=np.float64)))
+
+    def clear(self) -> None:
+        """Drop every row."""
+        a = self.arrays
+        a.vals.fill(-1)
+        a.sizes[4] = 0
+
+    def drop_failed(self) -> None:
+        """Drop the rows of failed simulations."""
+        a = self.arrays
+        if a.sizes[4]:
+            used = (a.keys != _EMPTY) & (a.vals >= 0)
+            failed = np.zeros(len(a.vals), dtype=bool)
+            failed[used] = ~a.success[a.vals[used]]
+            a.vals[failed] = -1
+            a.sizes[4] -= int(failed.sum())
+
+    def drop(self, state: State, i: int) -> None:
+        """Drop the row of (full ``state``, child ``i``)."""
+        if self.index is None or self.generation != self.index.generation:
+            return
+        sid = self.index.find(state)
+        if sid >= 0:
+            a = self.arrays
+            n_children = self.index.applicable.shape[1]
+            s = int(_row_slot(a.keys, -(sid * n_children + i) - 1))
+            if a.keys[s] != _EMPTY and a.vals[s] >= 0:
+                a.vals[s] = -1
+                a.sizes[4] -= 1
+
+
+class SMDPArrays(NamedTuple):
+    """Where the construction kernel writes the SMDP (the caller grows it when the kernel asks)."""
+
+    order: np.ndarray  # int64 [states]: the state ids, in index order (the breadth-first queue)
+    pos: np.ndarray  # int64 [state ids]: an id's position in ``order``, -1 if not met
+    row_state: np.ndarray  # int64 [rows]
+    row_child: np.ndarray  # int64 [rows]
+    row_failed: np.ndarray  # bool [rows]
+    row_const: np.ndarray  # float64 [rows]
+    edge_row: np.ndarray  # int64 [edges]
+    edge_target: np.ndarray  # int64 [edges]
+    edge_weight: np.ndarray  # float64 [edges]
+    frontier: np.ndarray  # int64 [states]
+    sizes: np.ndarray  # int64 [4]: states, rows, edges and frontier states written
+
+
+DONE, NEEDS_ROWS, NEEDS_MASKS, NEEDS_ROOM = 0, 1, 2, 3
+"""What :func:`_construct` returns with the queue position it stopped at: the SMDP is complete,
+the state there has a child without a row (the caller reads its outcomes), states without their
+masks were met, or ``out`` (or the state index) must grow."""
+
+
+@njit(cache=True)
+def _construct(q, given, given_q, visits, masked, applicable, finished, states, rows, child, out):
+    """Algorithm 2 from queue position ``q`` on, over state ids, exactly as :func:`construct_smdp`
+    would (the queue is ``out.order``: states are dequeued in the order they were indexed, layer
+    by layer). ``given`` are the rows of the state at ``given_q``, one per applicable child, read
+    by the caller; every other row comes from ``rows``. Returns ``(status, q)``."""
+    sizes = out.sizes
+    n_children = applicable.shape[1]
+    full = np.empty(states.digits.shape[1], dtype=np.int64)
+    while q < sizes[0]:  # line 2: while state_queue not empty
+        sid = out.order[q]  # line 3: s = state_queue.dequeue
+        if sid >= masked:
+            return NEEDS_MASKS, q
+        n_rows = 0
+        for i in range(n_children):
+            n_rows += applicable[sid, i]
+        if finished[sid] or n_rows == 0:
+            q += 1
+            continue  # the SMDP ends at s (worth its end value in solve_smdp)
+        if sizes[0] > visits:
+            out.frontier[sizes[3]] = q  # beyond the budget: left unexpanded
+            sizes[3] += 1
+            q += 1
+            continue
+        use_given = q == given_q
+        n_edges = 0
+        k = 0
+        for i in range(n_children):  # line 5: for all tasks i (applicable at s)
+            if applicable[sid, i]:
+                if use_given:
+                    r = given[k]
+                else:  # line 6: [succ, reward, dist] = SimulateTask(s, i), as the store holds it
+                    slot = _row_slot(rows.keys, _row_key(sid, i, states, child))
+                    r = rows.vals[slot] if rows.keys[slot] != _EMPTY else -1
+                    if r < 0:
+                        return NEEDS_ROWS, q
+                n_edges += rows.length[r]
+                k += 1
+        count = states.count[0]
+        if (
+            sizes[1] + n_rows > len(out.row_state) or sizes[2] + n_edges > len(out.edge_row) or sizes[0] + n_edges > len(out.order)
+            or count + n_edges > len(states.digits) or 2 * (count + n_edges) > len(states.slots) or count + n_edges > len(out.pos)
+        ):
+            return NEEDS_ROOM, q
+        k = 0
+        for i in range(n_children):
+            if not applicable[sid, i]:
+                continue
+            if use_given:
+                r = given[k]
+            else:
+                r = rows.vals[_row_slot(rows.keys, _row_key(sid, i, states, child))]
+            k += 1
+            row = sizes[1]
+            sizes[1] += 1
+            out.row_state[row] = q
+            out.row_child[row] = i
+            out.row_failed[row] = not rows.success[r]  # lines 7-9: R(s, i) <- R_max, P(s|s, i) <- 1 (worth v_max)
+            out.row_const[row] = rows.reward[r]  # line 11: R(s, i) <- reward
+            width = rows.width[r]
+            d = rows.dstart[r]
+            for e in range(rows.length[r]):  # lines 12 and 14: P(.|s, i) <- dist; for all s' in dist
+                if width == 0:  # a full state
+                    full[:] = rows.digits[d : d + len(full)]
+                    d += len(full)
+                else:  # the child's features' values in s
+                    full[:] = states.digits[sid]
+                    for f in range(width):
+                        full[child.feat[i, f]] = rows.digits[d + f]
+                    d += width
+                t = _intern_state(states, full)
+                j = out.pos[t]
+                if j < 0:  # s' is new (line 4, when it is dequeued)
+                    j = sizes[0]
+                    out.pos[t] = j
+                    out.order[j] = t  # line 15: state_queue.enqueue(s')
+                    sizes[0] += 1
+                edge = sizes[2]
+                sizes[2] += 1
+                out.edge_row[edge] = row
+                out.edge_target[edge] = j
+                out.edge_weight[edge] = rows.weight[rows.start[r] + e]
+        q += 1
+    return DONE, q
+
+
+def _grown(out: SMDPArrays, n_ids: int, grow: bool) -> SMDPArrays:
+    """``out`` with ``pos`` covering ``n_ids`` ids and, if ``grow``, twice the room."""
+    fields = out._asdict()
+    if len(out.pos) < n_ids:
+        pos = np.full(max(n_ids, 2 * len(out.pos)), -1, dtype=np.int64)
+        pos[: len(out.pos)] = out.pos
+        fields["pos"] = pos
+    if grow:
+        for name in ("order", "frontier", "row_state", "row_child", "row_failed", "row_const", "edge_row", "edge_target", "edge_weight"):
+            fields[name] = np.resize(fields[name], 2 * len(fields[name]))
+    return SMDPArrays(**fields)
+
+
+class IndexedOutcomes(Protocol):
+    """What :func:`construct_indexed` reads of SimulateTask: per child, whether its outcome is
+    keyed by its own features (``projected``), and (``row``) the :class:`Row` of (s, i) with its
+    targets as the store holds them (the child's features' values where projected), or ``None``
+    where that would need a new simulation and ``simulate`` is False."""
+
+    def projected(self, i: int) -> bool: ...
+
+    def row(self, state: State, i: int, simulate: bool) -> Row | None: ...
+
+
+def _child_arrays(child_features: list[np.ndarray], nvec: np.ndarray) -> ChildArrays:
+    """The :class:`ChildArrays` of a parent's children (``projected`` set per decision); a child
+    whose projected states' codes would not fit an int64 key is ``codable`` False (keyed by id)."""
+    n, F = len(child_features), len(nvec)
+    feat, stride = np.zeros((n, F), dtype=np.int64), np.zeros((n, F), dtype=np.int64)
+    n_feat, codable = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
+    for i, features in enumerate(child_features):
+        k = len(features)
+        feat[i, :k], n_feat[i] = features, k
+        size = 1
+        for j in range(k - 1, -1, -1):
+            stride[i, j] = size
+            size *= int(nvec[features[j]])
+        codable[i] = size * max(n, 1) < 2**62
+    return ChildArrays(np.zeros(n, dtype=bool), feat, n_feat, stride, codable)
+
+
+def construct_indexed(
+    start: State, outcomes: IndexedOutcomes, index: StateIndex, table: RowTable, children: ChildArrays, budget: Budget,
+) -> SMDP:
+    """:func:`construct_smdp` over the states' ids: the same SMDP (states, rows and edges in the
+    same order), built by the :func:`_construct` kernel from ``table``'s rows; a state with a
+    child the table has no row for is read through ``outcomes`` (each row then kept in the
+    table), as :func:`construct_smdp` reads every state."""
+    index.active += 1
+    table.active += 1
+    try:
+        rows = table.sync(index)
+        child = children._replace(projected=np.array([outcomes.projected(i) for i in range(len(children.projected))], dtype=bool))
+        sid = index.intern(start)
+        n = 1024
+        out = SMDPArrays(
+            np.zeros(n, dtype=np.int64), np.full(len(index.arrays.digits), -1, dtype=np.int64), np.zeros(n, dtype=np.int64),
+            np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool), np.zeros(n), np.zeros(n, dtype=np.int64),
+            np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(4, dtype=np.int64),
+        )
+        out.order[0] = sid
+        out.pos[sid] = 0
+        out.sizes[0] = 1
+        simulated = 0  # new simulations so far, against the budget
+        q, given, given_q = 0, np.zeros(0, dtype=np.int64), -1
+        while True:
+            status, q = _construct(q, given, given_q, budget.visits, index.masked, index.applicable, index.finished, index.arrays, rows, child, out)
+            if status == DONE:
+                break
+            if status == NEEDS_MASKS:
+                index.fill()
+            elif status == NEEDS_ROOM:
+                index.room(max(1024, len(index)))
+                out = _grown(out, len(index.arrays.digits), True)
+            else:  # NEEDS_ROWS: the state's outcomes, read (or simulated) as construct_smdp reads them
+                s_id = int(out.order[q])
+                s = index.state(s_id)
+                may_simulate = simulated < budget.new_states
+                kept, new, complete = [], 0, True
+                for i in np.flatnonzero(index.applicable[s_id]).tolist():
+                    row = outcomes.row(s, i, may_simulate)
+                    if row is None:
+                        complete = False
+                        continue
+                    width = int(child.n_feat[i]) if child.projected[i] else 0
+                    kept.append(table.put(int(_row_key(s_id, i, index.arrays, child)), row, width))  # at once: a store clearing later drops it
+                    new += row.new
+                rows = table.arrays
+                if complete:
+                    simulated += new
+                    given, given_q = np.asarray(kept, dtype=np.int64), q
+                else:
+                    out.frontier[out.sizes[3]] = q  # its outcomes need new simulations beyond the budget: left unexpanded
+                    out.sizes[3] += 1
+                    q += 1
+    finally:
+        index.active -= 1
+        table.active -= 1
+    n_states, n_rows, n_edges, n_frontier = out.sizes.tolist()
+    smdp = SMDP(start)
+    smdp.ids = out.order[:n_states].copy()
+    smdp.states = list(map(tuple, index.arrays.digits[smdp.ids].tolist()))
+    smdp._index = None
+    smdp.row_state, smdp.row_child = out.row_state[:n_rows].copy(), out.row_child[:n_rows].copy()
+    smdp.row_failed, smdp.row_const = out.row_failed[:n_rows].copy(), out.row_const[:n_rows].copy()
+    smdp.edge_row, smdp.edge_target = out.edge_row[:n_edges].copy(), out.edge_target[:n_edges].copy()
+    smdp.edge_weight, smdp.frontier = out.edge_weight[:n_edges].copy(), out.frontier[:n_frontier].copy()
     return smdp
 
 
@@ -219,14 +778,14 @@ class SolvedSMDP:
         rows = np.flatnonzero((row_state == s_idx) & self.top)
         if len(rows) == 0:
             return None
-        return self.smdp.row_child[int(rows[0])]
+        return int(self.smdp.row_child[int(rows[0])])
 
     def greedy(self) -> dict[int, int]:
         """State index -> greedy child, for every expanded state."""
-        policy: dict[int, int] = {}
-        for row in np.flatnonzero(self.top).tolist():
-            policy.setdefault(self.smdp.row_state[row], self.smdp.row_child[row])
-        return policy
+        rows = np.flatnonzero(self.top)
+        owner = np.asarray(self.smdp.row_state, dtype=np.int64)[rows]
+        first = np.r_[True, owner[1:] != owner[:-1]] if len(rows) else np.zeros(0, dtype=bool)  # rows are grouped by state
+        return dict(zip(owner[first].tolist(), np.asarray(self.smdp.row_child, dtype=np.int64)[rows[first]].tolist()))
 
 
 def _sweep(
@@ -318,10 +877,15 @@ class OutcomeCache:
       re-weighted since the last full drop (stochastic domains).
     - **Reuse.** The last solved SMDP is reused while it is complete (no frontier), contains the
       state and no outcome was dropped since (``drops``).
-    - **Bound.** Each store (outcomes, values, and the applicability memo of
-      :class:`TaskSelection`) is cleared whole when it holds more than ``max_cache`` entries,
-      before its next entry. This changes behaviour only on overflow (the benchmarks never
-      reach it).
+    - **Rows.** ConstructSMDP reads the outcomes as rows from a :class:`RowTable` (one per store:
+      the learner's ``rows`` here, a query's in its overlay), each row read from the store once.
+      A row is a function of its outcome alone, so whatever drops outcomes drops their rows (all
+      of them, the failed ones, one); a dropped row is read from the store again.
+    - **Bound.** Each store (outcomes, values) is cleared whole when it holds more than
+      ``max_cache`` entries, before its next entry. This changes behaviour only on overflow (the
+      benchmarks never reach it). The applicability memo (:class:`StateIndex`, pure) is cleared
+      whole beyond ``max_cache`` states, but only between constructions, and every row table
+      with it; that changes nothing but what is read again.
 
     With ``refresh`` False (SMDP-RMAX: outcomes are functions of frozen executions) the model
     epoch does not apply: outcomes change only by :meth:`forget`.
@@ -340,6 +904,7 @@ class OutcomeCache:
         self._full: tuple[int, int, int, int] | None = None  # (period, reweights, parents, thresholds) at the last full drop
         self._known = -1  # the model's known-rows count at the last check
         self._overlay: QueryOverlay | None = None  # the query path's (never read by the learner)
+        self.rows = RowTable()  # the outcomes as ConstructSMDP's rows, per (state id, child)
 
     def __len__(self) -> int:
         """How many outcomes are cached."""
@@ -355,6 +920,7 @@ class OutcomeCache:
         """Cache an outcome (a failed one is remembered as such, to be redone)."""
         if _bounded_put(self.entries, key, result, self.max_entries):
             self.failed.clear()
+            self.rows.clear()
             self.drops += 1
         if not result.success:
             self.failed.add(key)
@@ -379,6 +945,7 @@ class OutcomeCache:
             self.entries.clear()
             self.failed.clear()
             self.values.clear()
+            self.rows.clear()
             self.drops += 1
             self._full = (period, epoch[1], epoch[2], epoch[3])
         elif drop is FAILED:
@@ -386,18 +953,22 @@ class OutcomeCache:
                 for key in self.failed:
                     self.entries.pop(key, None)
                 self.failed.clear()
+                self.rows.drop_failed()
                 self.drops += 1
         if drop is not None:
             self._known = epoch[0]
         return self
 
     def forget(self, key: Key | None = None) -> None:
-        """Drop one outcome (``None``: every outcome; the values stay): SMDP-RMAX's records changed."""
+        """Drop one outcome (``None``: every outcome; the values stay): SMDP-RMAX's records changed
+        (its keys are full states, so one row goes with the outcome)."""
         if key is None:
             self.entries.clear()
             self.failed.clear()
+            self.rows.clear()
         else:
             self.entries.pop(key, None)
+            self.rows.drop(*key)
         self.drops += 1
 
     def overlay(self, epoch: tuple[int, int, int, int], period: int) -> QueryOverlay:
@@ -423,7 +994,7 @@ class OutcomeCache:
     def reuse(self, state: State) -> SolvedSMDP | None:
         """The last solved SMDP, if it serves ``state`` (complete, contains it, nothing dropped since)."""
         last = self.last
-        if last is not None and last[0] == self.drops and not last[1].smdp.frontier and state in last[1].smdp.index:
+        if last is not None and last[0] == self.drops and len(last[1].smdp.frontier) == 0 and state in last[1].smdp.index:
             return last[1]
         return None
 
@@ -434,11 +1005,11 @@ class OutcomeCache:
             return  # nothing was solved: no values to keep
         if len(self.values) > self.max_entries:
             self.values.clear()
-        order = list(solved.smdp.index)
-        kept = ~np.zeros(len(order), dtype=bool)
-        kept[solved.smdp.frontier] = False
-        for k in np.flatnonzero(kept).tolist():
-            self.values[order[k]] = (float(solved.values[k]), float(solved.reach[k]))
+        states = solved.smdp.states
+        kept = np.ones(len(states), dtype=bool)
+        kept[np.asarray(solved.smdp.frontier, dtype=np.int64)] = False
+        kept = np.flatnonzero(kept)
+        self.values.update(zip([states[k] for k in kept.tolist()], zip(solved.values[kept].tolist(), solved.reach[kept].tolist())))
 
 
 class QueryOverlay:
@@ -456,6 +1027,7 @@ class QueryOverlay:
         self.solved: dict[State, SolvedSMDP] = {}
         self.simulations = 0  # the query's own, apart (never in the learner's figures)
         self.constructions = 0
+        self.rows = RowTable()  # rows of what this overlay reads (never the learner's table)
 
     def get(self, key: Key) -> TaskOutcome | None:
         """The query's own outcome of ``key``, else the learner's where its next check keeps it."""
@@ -488,8 +1060,8 @@ class QueryOverlay:
 
     def keep(self, state: State, solved: SolvedSMDP) -> None:
         """Keep the query's solution: for every state of a complete SMDP, else for ``state``."""
-        if not solved.smdp.frontier:
-            self.solved.update(dict.fromkeys(solved.smdp.index, solved))
+        if len(solved.smdp.frontier) == 0:
+            self.solved.update(dict.fromkeys(solved.smdp.states, solved))
         else:
             self.solved[state] = solved
 
@@ -510,15 +1082,16 @@ class SimulatedOutcomes:
         self.store = store
         self.features: list[Any] = [_UNSET] * len(selection.children)
 
-    def __call__(self, state: State, i: int, simulate: bool = True) -> Row | None:
-        """The :class:`Row` of (``state``, child ``i``), with full next states (see :data:`OutcomeFn`)."""
+    def __call__(self, state: State, i: int, simulate: bool = True, expand: bool = True) -> Row | None:
+        """The :class:`Row` of (``state``, child ``i``), with full next states (see :data:`OutcomeFn`;
+        ``expand`` False: as the store holds them, see :meth:`row`)."""
         result, features, new = self.outcome(state, i, simulate)
         if result is None:
             return None
         if not result.success:
             return Row(False, self.selection.core.v_max, [], _NO_WEIGHTS, new)
         mean, targets, weights = result.backup_terms(self.selection.core.gamma)
-        if features is not None:
+        if features is not None and expand:
             positions = self.selection.child_positions[i]  # the features as Python ints (fast list indexing)
             full = list(state)
             expanded = []
@@ -528,6 +1101,16 @@ class SimulatedOutcomes:
                 expanded.append(tuple(full))
             targets = expanded
         return Row(True, mean, targets, weights, new)
+
+    def projected(self, i: int) -> bool:
+        """The outcome of child ``i`` is keyed by its features' values (see :meth:`projection`)
+        and the construction kernel can key it so (:class:`ChildArrays`)."""
+        return self.projection(i) is not None and bool(self.selection.child_arrays.codable[i])
+
+    def row(self, state: State, i: int, simulate: bool) -> Row | None:
+        """The :class:`Row` of (``state``, child ``i``), its targets the child's features' values
+        where :meth:`projected`, else full states (``None`` as for :data:`OutcomeFn`)."""
+        return self(state, i, simulate, expand=not self.projected(i))
 
     def projection(self, i: int) -> np.ndarray | None:
         """Features the outcome of child ``i`` depends on, or ``None`` (all of them).
@@ -612,13 +1195,14 @@ class TaskSelection:
         self.slack, self.reach_slack = goal_slacks(core.tol, core.gamma) if self.goal_directed else (1e-9, 1e-9)
         self.pseudo_reward = None if parent == "root" else h.node(parent).pseudo_reward
         self.cache = OutcomeCache(core.max_cache, self.refresh)
-        self._masks: dict[State, tuple[np.ndarray, bool]] = {}  # pure memo: state -> (applicable, finished)
+        self.states = StateIndex(self, len(h.features), len(self.children))  # pure memo: state -> id, its (applicable, finished)
         self.child_features = [np.array(h.node_features(c.name), dtype=np.int64) for c in self.children]
         self.child_positions = [features.tolist() for features in self.child_features]
         # a state's values of each child's features, as a tuple (a projected outcome's key)
         self.child_digits = [
             operator.itemgetter(*f) if len(f) > 1 else (lambda state, f=tuple(f): tuple(state[g] for g in f)) for f in self.child_positions
         ]
+        self.child_arrays = _child_arrays(self.child_features, np.asarray(h.nvec, dtype=np.int64))
         self.outside: dict[int, np.ndarray] = {}  # leaf child -> factor ids outside its features (structure)
         if self.refresh:
             packed = core.packed
@@ -655,26 +1239,21 @@ class TaskSelection:
     def masks(self, state: State) -> tuple[np.ndarray, bool]:
         """(applicable children, parent goal holds) at one state; the conditions never change,
         so this is memoized (bounded like the cache)."""
-        hit = self._masks.get(state)
-        if hit is None:
-            arr = np.asarray([state], dtype=np.int64)
-            hit = (self.applicable(arr)[0], bool(self.finished(arr)[0]))
-            _bounded_put(self._masks, state, hit, self.core.max_cache)
-        return hit
+        index = self.states
+        index.bound(self.core.max_cache)
+        sid = index.intern(state)
+        index.fill()
+        return index.applicable[sid], bool(index.finished[sid])
 
     def masks_of(self, states: list[State]) -> list[tuple[np.ndarray, bool]]:
         """:meth:`masks` of many states, the missing ones computed in one vectorized call
         (ConstructSMDP's ``applicable_fn``)."""
-        memo = self._masks
-        missing = list(dict.fromkeys(st for st in states if st not in memo))
-        if missing:
-            if len(memo) + len(missing) > self.core.max_cache:
-                memo.clear()
-                missing = list(dict.fromkeys(states))
-            arr = np.asarray(missing, dtype=np.int64)
-            for st, app, fin in zip(missing, self.applicable(arr), self.finished(arr).tolist()):
-                memo[st] = (app, fin)
-        return [memo[st] for st in states]
+        index = self.states
+        index.bound(self.core.max_cache)
+        ids = [index.intern(st) for st in states]
+        index.fill()
+        finished = index.finished[ids].tolist()
+        return [(index.applicable[sid], fin) for sid, fin in zip(ids, finished)]
 
     def applicable_children(self, state: State) -> np.ndarray:
         """Indices of the children that can start in ``state``."""
@@ -772,14 +1351,11 @@ class TaskSelection:
         """:func:`solve_smdp`'s start: the values ``warm`` holds (earlier solutions; 0 if none),
         and where the SMDP ends 0 (the parent's pseudo-reward at its goal), with a reach of 1
         at the parent's goal and 0 elsewhere."""
-        order = list(smdp.index)
+        order = smdp.states
         n = len(order)
-        values = np.zeros(n)
-        reach = np.zeros(n)
-        for k, st in enumerate(order):
-            hit = warm.get(st)
-            if hit is not None:
-                values[k], reach[k] = hit  # warm start (and the frontier's value)
+        zero = (0.0, 0.0)
+        start = np.asarray([warm.get(st, zero) for st in order], dtype=np.float64).reshape(n, 2)  # warm start (and the frontier's value)
+        values, reach = start[:, 0].copy(), start[:, 1].copy()
         ends = smdp.ends()
         values[ends] = 0.0  # no applicable child, or the parent's goal: the SMDP ends there
         reach[ends] = 0.0
@@ -802,7 +1378,8 @@ class TaskSelection:
             store.constructions += 1
             core = self.core
             budget = Budget(core.max_smdp_states, VISIT_FACTOR * core.max_smdp_states)
-            smdp = construct_smdp(state, self.outcomes_class(self, store), self.masks_of, budget)
+            self.states.bound(core.max_cache)
+            smdp = construct_indexed(state, self.outcomes_class(self, store), self.states, store.rows, self.child_arrays, budget)
             solved = solve_smdp(smdp, self.start_values(smdp, store.values), self.solve_settings())
             store.keep(state, solved)
         return solved
@@ -810,7 +1387,7 @@ class TaskSelection:
     def policy_from(self, state: State, store: Store) -> dict[State, int]:
         """Greedy child in every expanded state of the SMDP constructed from ``state``."""
         solved = self.solved(state, store)
-        order = list(solved.smdp.index)
+        order = solved.smdp.states
         return {order[s_idx]: child for s_idx, child in solved.greedy().items()}
 
     def best_child(self, state: State, store: Callable[[], Store]) -> int | None:
@@ -853,6 +1430,14 @@ class ExecutedOutcomes:
             return Row(False, self.selection.core.v_max, [], _NO_WEIGHTS, False)
         mean, targets, weights = result.backup_terms(self.selection.core.gamma)
         return Row(True, mean, targets, weights, False)
+
+    def projected(self, i: int) -> bool:
+        """Never: the executions are kept per full state."""
+        return False
+
+    def row(self, state: State, i: int, simulate: bool) -> Row:
+        """The :class:`Row` of (``state``, child ``i``), full states (see :meth:`__call__`)."""
+        return self(state, i, simulate)
 
     def outcome(self, state: State, i: int, simulate: bool) -> tuple[TaskOutcome, None, bool]:
         """(the executions' outcome of child ``i`` from ``state``, ``None``: full states, False)."""
