@@ -115,12 +115,17 @@ class SMDP:
     to its position), one row per (state, child) with its mean return, sparse edges (row -> next
     state, weight ``E[gamma^tau]``), and the frontier (states left unexpanded). Rows are grouped
     by state, in state order. :func:`construct_smdp` fills lists; :func:`construct_indexed`
-    arrays (and ``ids``: each state's id in the parent's :class:`StateIndex`)."""
+    arrays (and ``ids``: each state's id in the parent's :class:`StateIndex` while its
+    ``generation`` holds; ``digits``: the states, whose tuples are built only when read)."""
 
     def __init__(self, start: State) -> None:
-        self.states: list[State] = [start]
+        self._states: list[State] | None = [start]
         self._index: dict[State, int] | None = {start: 0}
         self.ids: np.ndarray | None = None
+        self.digits: np.ndarray | None = None
+        self.state_index: StateIndex | None = None
+        self.generation = -1
+        self._sorted: tuple[np.ndarray, np.ndarray] | None = None
         self.row_state: Sequence[int] = []
         self.row_child: Sequence[int] = []
         self.row_failed: Sequence[bool] = []
@@ -131,15 +136,47 @@ class SMDP:
         self.frontier: Sequence[int] = []
 
     @property
+    def states(self) -> list[State]:
+        """The states, in index order (built on first use from ``digits``)."""
+        if self._states is None:
+            self._states = list(map(tuple, self.digits.tolist()))
+        return self._states
+
+    @property
+    def n_states(self) -> int:
+        return len(self._states) if self._states is not None else len(self.digits)
+
+    @property
     def index(self) -> dict[State, int]:
         """State -> its position (built on first use where the construction did not keep one)."""
         if self._index is None:
             self._index = dict(zip(self.states, range(len(self.states))))
         return self._index
 
+    def position(self, state: State) -> int | None:
+        """The position of ``state``, ``None`` if it is not a state of the SMDP (by its id while
+        the index that gave the ids was not cleared, else through :attr:`index`)."""
+        if self._index is None and self.state_index is not None and self.generation == self.state_index.generation:
+            sid = self.state_index.find(state)
+            if sid < 0:
+                return None
+            if self._sorted is None:
+                order = np.argsort(self.ids, kind="stable")
+                self._sorted = (self.ids[order], order)
+            ids, order = self._sorted
+            k = int(np.searchsorted(ids, sid))
+            return int(order[k]) if k < len(ids) and ids[k] == sid else None
+        return self.index.get(state)
+
+    def states_at(self, positions: list[int]) -> list[State]:
+        """The states at ``positions`` (without building every state's tuple)."""
+        if self._states is not None:
+            return [self._states[k] for k in positions]
+        return list(map(tuple, self.digits[positions].tolist()))
+
     def ends(self) -> np.ndarray:
         """Mask over states: the SMDP ends there (no applicable child, or the parent's goal)."""
-        ends = np.ones(len(self.states), dtype=bool)
+        ends = np.ones(self.n_states, dtype=bool)
         ends[np.asarray(self.frontier, dtype=np.int64)] = False
         ends[np.asarray(self.row_state, dtype=np.int64)] = False
         return ends
@@ -201,7 +238,7 @@ class StateArrays(NamedTuple):
     """A :class:`StateIndex` as the kernels read it: the states' features and an open-addressing
     map from a state to its id."""
 
-    digits: np.ndarray  # int64 [capacity, n_features]: the state of each id
+    digits: np.ndarray  # int32 (int64 where a feature would not fit) [capacity, n_features]: the state of each id
     slots: np.ndarray  # int64 [2^k]: an id, or -1 (empty); at most half full
     count: np.ndarray  # int64 [1]: ids in use
 
@@ -253,12 +290,15 @@ def _rehash(digits, count, slots):
 class StateIndex:
     """A parent's SMDP states interned as integer ids, with each id's applicability (the
     children that can start there, the parent's goal holds): a pure memo of the states, shared
-    by the learner and queries, that :func:`construct_indexed` and every :class:`RowTable` refer
-    to by id. Its bound is :class:`OutcomeCache`'s (``generation`` counts its clearings)."""
+    by the learner and queries, that :func:`construct_indexed`, every :class:`RowTable` and the
+    learner's :class:`WarmValues` (``kept``) refer to by id. Its bound is :class:`OutcomeCache`'s
+    (``generation`` counts its clearings; a clearing keeps the states ``kept`` holds, renumbered)."""
 
-    def __init__(self, selection: TaskSelection, n_features: int, n_children: int) -> None:
+    def __init__(self, selection: TaskSelection, n_features: int, n_children: int, wide: bool = True) -> None:
         self.selection = selection  # computes the masks
-        self.arrays = StateArrays(np.zeros((64, n_features), dtype=np.int64), np.full(128, -1, dtype=np.int64), np.zeros(1, dtype=np.int64))
+        self.dtype = np.int64 if wide else np.int32  # the features' values fit int32 (the usual case)
+        self.arrays = StateArrays(np.zeros((64, n_features), dtype=self.dtype), np.full(128, -1, dtype=np.int64), np.zeros(1, dtype=np.int64))
+        self.kept: WarmValues | None = None  # values whose states a clearing keeps
         self.applicable = np.zeros((64, n_children), dtype=bool)
         self.finished = np.zeros(64, dtype=bool)
         self.masked = 0  # ids below this have their masks
@@ -272,10 +312,16 @@ class StateIndex:
         """Clear the index whole (and with it, through ``generation``, every row table) if it
         holds more than ``max_entries`` states and no construction is under way."""
         if len(self) > max_entries and not self.active:
-            self.arrays.slots.fill(-1)
-            self.arrays.count[0] = 0
+            a = self.arrays
+            keep = np.zeros(0, dtype=np.int64) if self.kept is None else self.kept.ids(len(self))
+            a.digits[: len(keep)] = a.digits[keep]
+            a.slots.fill(-1)
+            _rehash(a.digits, len(keep), a.slots)
+            a.count[0] = len(keep)
             self.masked = 0
             self.generation += 1
+            if self.kept is not None:
+                self.kept.renumber(keep)
 
     def room(self, extra: int) -> StateArrays:
         """The arrays, grown (and rehashed) to take ``extra`` more states."""
@@ -285,7 +331,7 @@ class StateIndex:
             n = int(a.count[0])
             digits = a.digits
             if need > len(digits):
-                digits = np.zeros((max(need, 2 * len(digits)), digits.shape[1]), dtype=np.int64)
+                digits = np.zeros((max(need, 2 * len(digits)), digits.shape[1]), dtype=digits.dtype)
                 digits[:n] = a.digits[:n]
             size = len(a.slots)
             while 2 * need > size:
@@ -316,7 +362,7 @@ class StateIndex:
             size = max(n, 2 * len(self.finished))
             self.applicable = np.resize(self.applicable, (size, self.applicable.shape[1]))
             self.finished = np.resize(self.finished, size)
-        arr = self.arrays.digits[self.masked : n]
+        arr = self.arrays.digits[self.masked : n].astype(np.int64)
         self.applicable[self.masked : n] = self.selection.applicable(arr)
         self.finished[self.masked : n] = self.selection.finished(arr)
         self.masked = n
@@ -698,7 +744,7 @@ def construct_indexed(
             if status == NEEDS_MASKS:
                 index.fill()
             elif status == NEEDS_ROOM:
-                index.room(max(1024, len(index)))
+                index.room(max(1024, len(index) // 2))
                 out = _grown(out, len(index.arrays.digits), True)
             else:  # NEEDS_ROWS: the state's outcomes, read (or simulated) as construct_smdp reads them
                 s_id = int(out.order[q])
@@ -727,8 +773,9 @@ def construct_indexed(
     n_states, n_rows, n_edges, n_frontier = out.sizes.tolist()
     smdp = SMDP(start)
     smdp.ids = out.order[:n_states].copy()
-    smdp.states = list(map(tuple, index.arrays.digits[smdp.ids].tolist()))
-    smdp._index = None
+    smdp.digits = index.arrays.digits[smdp.ids]
+    smdp._states, smdp._index = None, None
+    smdp.state_index, smdp.generation = index, index.generation
     smdp.row_state, smdp.row_child = out.row_state[:n_rows].copy(), out.row_child[:n_rows].copy()
     smdp.row_failed, smdp.row_const = out.row_failed[:n_rows].copy(), out.row_const[:n_rows].copy()
     smdp.edge_row, smdp.edge_target = out.edge_row[:n_edges].copy(), out.edge_target[:n_edges].copy()
@@ -851,6 +898,68 @@ def solve_smdp(smdp: SMDP, v0: StartValues, settings: SolveSettings) -> SolvedSM
 # -- the outcome cache and a query's overlay of it ------------------------------------------------
 
 
+class WarmValues:
+    """The (value, reach) last solved per SMDP state, by the state's id in the parent's
+    :class:`StateIndex` (which keeps these states, renumbered, when it is cleared): the next
+    solution's warm start and its frontier's values. ``dict(values)`` gives id -> (value, reach)."""
+
+    def __init__(self) -> None:
+        self.value = np.zeros(64)
+        self.reach = np.zeros(64)
+        self.known = np.zeros(64, dtype=bool)
+        self.count = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def keys(self) -> list[int]:
+        return np.flatnonzero(self.known).tolist()
+
+    def __getitem__(self, sid: int) -> tuple[float, float]:
+        if not (0 <= sid < len(self.known) and self.known[sid]):
+            raise KeyError(sid)
+        return float(self.value[sid]), float(self.reach[sid])
+
+    def clear(self) -> None:
+        self.known[:] = False
+        self.count = 0
+
+    def ids(self, n: int) -> np.ndarray:
+        """The ids (below ``n``) that have values, in order."""
+        return np.flatnonzero(self.known[:n])
+
+    def renumber(self, kept: np.ndarray) -> None:
+        """The index kept the states ``kept`` (ids in order) as ids ``0..len(kept)-1``."""
+        k = len(kept)
+        self.value[:k], self.reach[:k] = self.value[kept], self.reach[kept]
+        self.known[:] = False
+        self.known[:k] = True
+
+    def get(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(values, reach) of the states ``ids`` (0 where none was solved), new arrays."""
+        inside = ids < len(self.known)
+        hit = np.zeros(len(ids), dtype=bool)
+        hit[inside] = self.known[ids[inside]]
+        values, reach = np.zeros(len(ids)), np.zeros(len(ids))
+        values[hit], reach[hit] = self.value[ids[hit]], self.reach[ids[hit]]
+        return values, reach
+
+    def put(self, ids: np.ndarray, values: np.ndarray, reach: np.ndarray) -> None:
+        """Keep the (value, reach) of the distinct states ``ids``."""
+        if len(ids) == 0:
+            return
+        top = int(ids.max()) + 1
+        if top > len(self.known):
+            size = max(top, 2 * len(self.known))
+            for name in ("value", "reach", "known"):
+                old = getattr(self, name)
+                new = np.zeros(size, dtype=old.dtype)
+                new[: len(old)] = old
+                setattr(self, name, new)
+        self.count += int(len(ids) - self.known[ids].sum())
+        self.value[ids], self.reach[ids], self.known[ids] = values, reach, True
+
+
 def _bounded_put(store: dict, key: Any, value: Any, max_entries: int) -> bool:
     """Put ``key``, first clearing ``store`` whole if it holds more than ``max_entries`` (the
     cache bound, see :class:`OutcomeCache`); True if it was cleared."""
@@ -896,7 +1005,7 @@ class OutcomeCache:
         self.refresh = refresh
         self.entries: dict[Key, TaskOutcome] = {}
         self.failed: set[Key] = set()  # redone when a pair becomes known
-        self.values: dict[State, tuple[float, float]] = {}  # state -> (value, reach) last solved
+        self.values = WarmValues()  # state id -> (value, reach) last solved
         self.last: tuple[int, SolvedSMDP] | None = None  # (drops when solved, the SMDP)
         self.drops = 0  # bumped whenever cached outcomes are dropped
         self.simulations = 0
@@ -994,7 +1103,7 @@ class OutcomeCache:
     def reuse(self, state: State) -> SolvedSMDP | None:
         """The last solved SMDP, if it serves ``state`` (complete, contains it, nothing dropped since)."""
         last = self.last
-        if last is not None and last[0] == self.drops and len(last[1].smdp.frontier) == 0 and state in last[1].smdp.index:
+        if last is not None and last[0] == self.drops and len(last[1].smdp.frontier) == 0 and last[1].smdp.position(state) is not None:
             return last[1]
         return None
 
@@ -1005,11 +1114,10 @@ class OutcomeCache:
             return  # nothing was solved: no values to keep
         if len(self.values) > self.max_entries:
             self.values.clear()
-        states = solved.smdp.states
-        kept = np.ones(len(states), dtype=bool)
-        kept[np.asarray(solved.smdp.frontier, dtype=np.int64)] = False
-        kept = np.flatnonzero(kept)
-        self.values.update(zip([states[k] for k in kept.tolist()], zip(solved.values[kept].tolist(), solved.reach[kept].tolist())))
+        smdp = solved.smdp
+        kept = np.ones(smdp.n_states, dtype=bool)
+        kept[np.asarray(smdp.frontier, dtype=np.int64)] = False
+        self.values.put(smdp.ids[kept], solved.values[kept], solved.reach[kept])
 
 
 class QueryOverlay:
@@ -1195,7 +1303,9 @@ class TaskSelection:
         self.slack, self.reach_slack = goal_slacks(core.tol, core.gamma) if self.goal_directed else (1e-9, 1e-9)
         self.pseudo_reward = None if parent == "root" else h.node(parent).pseudo_reward
         self.cache = OutcomeCache(core.max_cache, self.refresh)
-        self.states = StateIndex(self, len(h.features), len(self.children))  # pure memo: state -> id, its (applicable, finished)
+        # pure memo: state -> id, its (applicable, finished); a clearing keeps the warm-start values' states
+        self.states = StateIndex(self, len(h.features), len(self.children), wide=int(np.max(h.nvec, initial=0)) > 2**31 - 1)
+        self.states.kept = self.cache.values
         self.child_features = [np.array(h.node_features(c.name), dtype=np.int64) for c in self.children]
         self.child_positions = [features.tolist() for features in self.child_features]
         # a state's values of each child's features, as a tuple (a projected outcome's key)
@@ -1347,25 +1457,22 @@ class TaskSelection:
             core.v_max, core.tol, self.goal_directed, self.slack, self.reach_slack, core.tol * (1.0 - core.gamma), core.reach_unknown,
         )
 
-    def start_values(self, smdp: SMDP, warm: dict[State, tuple[float, float]]) -> StartValues:
-        """:func:`solve_smdp`'s start: the values ``warm`` holds (earlier solutions; 0 if none),
-        and where the SMDP ends 0 (the parent's pseudo-reward at its goal), with a reach of 1
-        at the parent's goal and 0 elsewhere."""
-        order = smdp.states
-        n = len(order)
-        zero = (0.0, 0.0)
-        start = np.asarray([warm.get(st, zero) for st in order], dtype=np.float64).reshape(n, 2)  # warm start (and the frontier's value)
-        values, reach = start[:, 0].copy(), start[:, 1].copy()
+    def start_values(self, smdp: SMDP, warm: WarmValues) -> StartValues:
+        """:func:`solve_smdp`'s start for an SMDP just built by :func:`construct_indexed`: the
+        values ``warm`` holds (earlier solutions; 0 if none), and where the SMDP ends 0 (the
+        parent's pseudo-reward at its goal), with a reach of 1 at the parent's goal and 0 elsewhere."""
+        n = smdp.n_states
+        values, reach = warm.get(smdp.ids)  # warm start (and the frontier's value)
         ends = smdp.ends()
         values[ends] = 0.0  # no applicable child, or the parent's goal: the SMDP ends there
         reach[ends] = 0.0
         if self.goal_directed or self.pseudo_reward is not None:
             end_idx = np.flatnonzero(ends)
             at_goal = np.zeros(n, dtype=bool)
-            at_goal[end_idx] = [m[1] for m in self.masks_of([order[k] for k in end_idx.tolist()])]
+            at_goal[end_idx] = self.states.finished[smdp.ids[end_idx]]  # every state of the SMDP has its masks
             reach[at_goal] = 1.0
             if self.pseudo_reward is not None and at_goal.any():
-                states = np.asarray([order[k] for k in np.flatnonzero(at_goal).tolist()], dtype=np.int64)
+                states = smdp.digits[at_goal].astype(np.int64)
                 values[at_goal] = pseudo_reward_values(self.pseudo_reward, self.core.hierarchy.columns(states), len(states))
         return StartValues(values, reach)
 
@@ -1387,8 +1494,8 @@ class TaskSelection:
     def policy_from(self, state: State, store: Store) -> dict[State, int]:
         """Greedy child in every expanded state of the SMDP constructed from ``state``."""
         solved = self.solved(state, store)
-        order = solved.smdp.states
-        return {order[s_idx]: child for s_idx, child in solved.greedy().items()}
+        greedy = solved.greedy()
+        return dict(zip(solved.smdp.states_at(list(greedy)), greedy.values()))
 
     def best_child(self, state: State, store: Callable[[], Store]) -> int | None:
         """Index of the child to run from ``state``: a unique applicable child directly,
@@ -1400,7 +1507,7 @@ class TaskSelection:
         if len(candidates) == 1:
             return int(candidates[0])
         solved = self.solved(state, store())
-        return solved.greedy_at(solved.smdp.index[state])
+        return solved.greedy_at(solved.smdp.position(state))
 
     def choose(self, state: State) -> str | None:
         """The child task to run next from the real ``state`` (``None``: none can start), as

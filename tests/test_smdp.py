@@ -93,7 +93,7 @@ def filled(epoch, period=0) -> OutcomeCache:
     cache = OutcomeCache(100).check(epoch, period)
     cache.put(((0,), 0), OK)
     cache.put(((1,), 0), FAIL)
-    cache.values[(0,)] = (1.0, 0.5)
+    cache.values.put(np.array([0]), np.array([1.0]), np.array([0.5]))  # state id 0
     return cache
 
 
@@ -103,7 +103,7 @@ def test_a_pair_becoming_known_drops_only_the_failed_outcomes():
     drops = cache.drops
     cache.check((1, 0, 0, 4), 0)
     assert cache.outcome(((0,), 0)) is OK and cache.outcome(((1,), 0)) is None and len(cache) == 1
-    assert cache.values == {(0,): (1.0, 0.5)} and cache.drops == drops + 1
+    assert dict(cache.values) == {0: (1.0, 0.5)} and cache.drops == drops + 1
     assert cache.pending((1, 0, 0, 4), 0) is None
 
 
@@ -112,7 +112,7 @@ def test_raised_thresholds_switched_parents_and_periodic_reweights_drop_everythi
     cache = filled((0, 0, 0, 4))
     assert cache.pending(epoch, period) == ALL
     cache.check(epoch, period)
-    assert len(cache) == 0 and cache.values == {}
+    assert len(cache) == 0 and dict(cache.values) == {}
 
 
 def test_reweights_wait_for_the_next_period():
