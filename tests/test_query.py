@@ -133,3 +133,49 @@ def test_predict_answers_where_no_task_can_start():
     assert actions[1] == NO_TASK_ACTION
     assert actions[0] == actions[2] == model.predict(start, deterministic=True)[0]
     assert model.predict(done, deterministic=True)[0] == NO_TASK_ACTION
+
+
+def _learner_tables(core) -> dict:
+    """Copies of every parent's learner-side tables built over the state index: the row table
+    (keys, rows, sizes, the index generation it was built on), the warm-start values by id,
+    and the index's ids and masks as they stand."""
+    out = {}
+    for name, sel in core.selections.items():
+        rows, index, values = sel.cache.rows, sel.states, sel.cache.values
+        n = len(index)
+        out[name] = {
+            **{f"rows.{k}": np.array(v, copy=True) for k, v in rows.arrays._asdict().items()},
+            "rows.generation": rows.generation, "rows.index": rows.index is index,
+            "values": dict(values), "index.generation": index.generation,
+            "index.digits": index.arrays.digits[:n].copy(), "index.masked": index.masked,
+            "index.applicable": index.applicable[: index.masked].copy(), "index.finished": index.finished[: index.masked].copy(),
+        }
+    return out
+
+
+@pytest.mark.parametrize("env_id, steps", [("CSRL/PickupPlace2-v0", 3_000), ("CSRL/Household-v0", 4_000)])
+def test_queries_leave_the_learners_row_tables_and_state_ids_as_they_were(env_id, steps):
+    """``predict`` builds its SMDPs through its overlay's own row table: the learner's row table,
+    its warm-start values and the ids and masks the state index had already given stay exactly
+    as they were (the index may only grow: queries share it as a pure memo)."""
+    model = CSRL(env_id, seed=0).learn(steps)
+    core = model.core
+    before = _learner_tables(core)
+    assert any(len(t["values"]) for t in before.values())  # the learner has solved SMDPs
+    for deterministic in (True, False):
+        model.predict(sample_states(env_id, 50, seed=100), deterministic=deterministic)
+    assert any(len(sel.cache._overlay.rows.arrays.sizes) and sel.cache._overlay.rows.arrays.sizes[0] > 0
+               for sel in core.selections.values() if sel.cache._overlay is not None)  # the queries did read rows
+    after = _learner_tables(core)
+    for name, tables in before.items():
+        for key, value in tables.items():
+            got = after[name][key]
+            if key in ("index.digits", "index.applicable", "index.finished"):
+                got = got[: len(value)]  # what the index had; it may have grown
+            elif key == "index.masked":
+                assert got >= value, key
+                continue
+            if isinstance(value, np.ndarray):
+                np.testing.assert_array_equal(got, value, err_msg=f"{name}: {key}")
+            else:
+                assert got == value, f"{name}: {key}"
