@@ -90,6 +90,30 @@ def test_registered_as_the_entry_says(entry):
         importlib.reload(csrl_envs)  # re-importing does not register again (gymnasium would warn)
 
 
+# Taxi's DBN (csrl_envs.taxi.taxi_dbn) gives the passenger the destination as a parent under
+# dropoff, which gymnasium's dynamics do not need: a dropoff at the destination sets the
+# passenger to the landmark the taxi is at, as at any other landmark (the destination decides
+# the reward and the termination only). A superset, which Factored R-MAX learns more slowly with.
+NOT_A_PARENT = {("Taxi-v4", "passenger", "dropoff"): {"destination"}}
+
+
+@pytest.mark.parametrize("entry", entries())
+def test_theorem_1_parents_hold_the_true_dbn_parents(entry):
+    """Under every action, the parents Theorem 1 derives from the hierarchy for each component
+    hold the env's true DBN parents of its features: CSRL's factored model can express the
+    env's dynamics (a hierarchy that leaves a true parent out plans with a wrong model)."""
+    env = entry.make()
+    h, dbn = find_hierarchy(env), env.metadata[DBN_METADATA_KEY]
+    names = h.feature_names
+    for comp in h.components:
+        for a, action in enumerate(h.actions):
+            parents = {names[i] for i in h.parent(comp.index, a)}
+            for f in comp.features:
+                true = set(dbn[action].get(names[f], [names[f]]))  # a feature left out depends on itself
+                true -= NOT_A_PARENT.get((entry.id, names[f], action), set())
+                assert true <= parents, (entry.id, names[f], action, sorted(parents))
+
+
 @pytest.mark.parametrize("entry", entries())
 def test_carries_a_hierarchy_that_fits_its_spaces_its_dbn_and_a_maxq_hierarchy(entry):
     env = entry.make()

@@ -505,20 +505,14 @@ def test_hierarchy_structure_and_parents():
     assert isinstance(deliver, Task) and "mail_fetched" in deliver.features
     assert deliver.input == {"mail_fetched": 1, "mail_delivered": 0}
     assert set(h.node("goto_yard").actions) == set(DOOR_ACTIONS_NAMES)
-    dbn = household_dbn()
-    names = list(FEATURES)
-    for comp in h.components:
-        for a, action in enumerate(ACTION_NAMES):
-            parents = {names[i] for i in h.parent(comp.index, a)}
-            for fi in comp.features:
-                assert set(dbn[action][names[fi]]) <= parents, (names[fi], action, parents)
+    # Theorem 1's parents hold the true DBN's: tests/test_envs.py, for every bundled env
     text = h.describe()
     assert "Parent-action pairs" in text
     assert h.n_parent_action_pairs() > 0
     # the room inputs and goals select the right states
     from sb3_csrl.hierarchy import condition_mask
 
-    cols = {f: np.zeros(3, dtype=np.int64) for f in names}
+    cols = {f: np.zeros(3, dtype=np.int64) for f in FEATURES}
     cols["cell"] = np.array([cell(2, 15), cell(2, 15), cell(2, 9)])
     cols["light_off"] = np.array([0, 1, 0])
     cols["tv_off"] = np.array([1, 1, 0])

@@ -339,11 +339,4 @@ def test_hierarchy_structure():
     assert set(get.features) == {"robot", "object", "held"} and list(get.children) == ["navigate"]
     assert set(put.features) == {"robot", "held", "destination"} and list(put.children) == ["navigate"]
     assert set(nav.actions) == {"north", "south", "east", "west"}
-    # every derived parent set contains the true DBN parents of its features
-    dbn = pickup_place_dbn()
-    names = list(FEATURES)
-    for comp in h.components:
-        for a, action in enumerate(ACTION_NAMES):
-            parents = {names[i] for i in h.parent(comp.index, a)}
-            for fi in comp.features:
-                assert set(dbn[action][names[fi]]) <= parents, (names[fi], action, parents)
+    # Theorem 1's parents hold the true DBN's: tests/test_envs.py, for every bundled env
