@@ -271,6 +271,14 @@ class CountStore:
         self.used[0] = row + 1
         return row
 
+    def new_rows(self, n: int) -> np.ndarray:
+        """Allocate ``n`` consecutive rows (all zeros) at once: the rows ``n`` calls of
+        :meth:`new_row` would give."""
+        self.reserve(n)
+        start = int(self.used[0])
+        self.used[0] = start + n
+        return np.arange(start, start + n, dtype=np.int64)
+
     def reserve(self, rows: int) -> None:
         """Room for ``rows`` more rows (the arrays double until they fit)."""
         needed = int(self.used[0]) + rows
@@ -381,6 +389,21 @@ class _Rows:
             self.sorted_rows = np.insert(self.sorted_rows, pos, row)
         return row
 
+    def _add_rows(self, keys: np.ndarray) -> None:
+        """Rows for parent values never seen before, distinct, in their order: what
+        :meth:`_row` does one value at a time (restoring saved counts row by row was most of a
+        deployment twin's cost)."""
+        rows = self.store.new_rows(len(keys))
+        self.row_of.update(zip(keys.tolist(), rows.tolist()))
+        self._rows.extend(rows.tolist())
+        if self.index_start >= 0:
+            self.store.index[self.index_start + keys] = rows
+        else:
+            all_keys = np.concatenate([self.sorted_keys, keys])
+            all_rows = np.concatenate([self.sorted_rows, rows])
+            order = np.argsort(all_keys, kind="stable")
+            self.sorted_keys, self.sorted_rows = all_keys[order], all_rows[order]
+
     def record_row(self, key: int, row: int) -> None:
         """Record the row that :func:`count_step` gave a parent value seen for the first time
         (it wrote the dense index)."""
@@ -427,8 +450,7 @@ class _Rows:
         if self.index_start >= 0:  # only the entries in use: the rest of the index was never touched (nor paged in)
             self.store.index[self.index_start + self.keys()] = 0
         self._clear()
-        for key in np.asarray(state["parents"], dtype=np.int64).tolist():
-            self._row(key)
+        self._add_rows(np.asarray(state["parents"], dtype=np.int64))
         rows = self.rows()
         for name in ("total", *self._counts):
             saved = np.asarray(state[name])
