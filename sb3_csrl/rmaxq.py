@@ -255,6 +255,9 @@ class RMAXQCore:
         self.users = {a: [t for t in self.order if a in self.child_action[t]] for a in range(hierarchy.n_actions)}
         # Only a task without a primitive child can run out of available children.
         self._can_idle = {t: all(a < 0 for a in self.child_action[t]) for t in self.order}
+        # Per task: whether each state seen is finished (a function of the state alone: the
+        # hierarchy's conditions, never the counts), so planning tests each state once.
+        self._finished_at: dict[str, dict[int, bool]] = {t: {} for t in self.order}
         # Per task: cached models of the solved states (V_i = R_i, greedy child, exit distribution).
         self.value: dict[str, dict[int, float]] = {t: {} for t in self.order}
         self.choice: dict[str, dict[int, int]] = {t: {} for t in self.order}
@@ -309,7 +312,19 @@ class RMAXQCore:
     def _finished(self, task: str, flat: np.ndarray) -> np.ndarray:
         """Where ``task`` is over, for states of its space: ``T_task`` holds or no child is
         available (:meth:`_idle`). Finished states are the task's exits: a parent cannot invoke
-        it there, and its planning treats them as terminal, worth 0."""
+        it there, and its planning treats them as terminal, worth 0. Remembered per state."""
+        known = self._finished_at[task]
+        states = flat.tolist()
+        done = [known.get(s) for s in states]
+        if None in done:
+            new = [i for i, d in enumerate(done) if d is None]
+            found = self._finished_now(task, flat[new]).tolist()
+            for i, d in zip(new, found):
+                done[i] = known[states[i]] = d
+        return np.array(done, dtype=bool)
+
+    def _finished_now(self, task: str, flat: np.ndarray) -> np.ndarray:
+        """:meth:`_finished`, computed from the hierarchy's conditions."""
         done = self._terminal(task, flat)
         if self._can_idle[task] and not done.all():
             done[~done] = self._idle(task, flat[~done])
