@@ -30,12 +30,13 @@ $(VENV)/.installed-%: $(BIN)/activate pyproject.toml
 demo: $(VENV)/.installed-plot
 	$(BIN)/csrl-train --env CSRL/PickupPlace-v0 --timesteps 50000 --tensorboard-log runs --out results
 
-# -n auto: one pytest worker per core (pytest-xdist); a bare `pytest` runs in one process.
+# -n auto: one pytest worker per core (pytest-xdist), handed one test at a time (--maxschedchunk 1:
+# the slow tests come first, see tests/conftest.py); a bare `pytest` runs in one process.
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -n auto
+	$(BIN)/python -m pytest -n auto --maxschedchunk 1
 
 test-all: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -n auto -m "slow or not slow" --durations=25
+	$(BIN)/python -m pytest -n auto --maxschedchunk 1 -m "slow or not slow" --durations=25
 
 docs: $(VENV)/.installed-docs
 	$(BIN)/sphinx-build -W --keep-going -b html docs docs/_build/html

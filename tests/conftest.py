@@ -23,6 +23,14 @@ def _resident_bytes() -> int:
         return 0
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Run the slow learning tests first (each group in its collected order). With xdist
+    handing out one test at a time (``--maxschedchunk 1``, the Makefile's), the two workers
+    then share the long tests and finish together on short ones; in collection order, a
+    five-minute test that started late was the whole suite's tail."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture(autouse=True)
 def _free_cyclic_models():
     """After a test that left its worker large, free the models it built. A model is a reference

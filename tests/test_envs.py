@@ -14,6 +14,7 @@ its card and one registry entry.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import re
 import warnings
@@ -26,6 +27,7 @@ from gymnasium.utils.env_checker import check_env
 
 import csrl_envs
 from conftest import trained_csrl
+from test_docs import python_blocks
 from csrl_envs.registry import BUNDLED_ENVS, README_LINKS, BundledEnv, env_table, readme_table
 import sb3_csrl
 from sb3_csrl import CSRL, RMAXQ, FactoredEpsilonGreedy, FactoredRMAX, HierarchyError
@@ -262,12 +264,41 @@ def test_predict_is_total_on_every_state(entry, name):
 # -- CSRL learns the optimum ------------------------------------------------------------------
 
 
+def card_shortfall(entry: BundledEnv) -> float | None:
+    """The shortfall the entry's card shows under a slow snippet that is this test's run (CSRL
+    with its defaults, seed 0, ``learn_steps`` steps on ``gym.make(entry.id)``, scored by the
+    entry's ``optimality_gap``), or ``None``. ``test_docs`` checks that the snippet prints
+    exactly what the card shows, so such a run is trained once, there."""
+    gap = entry.optimality_gap
+    for block in python_blocks(ROOT / "docs" / "environments" / f"{entry.card}.md"):
+        if block.slow and block.output is not None and all(part in block.code for part in (
+            f'gym.make("{entry.id}")', f"CSRL(env, seed=0).learn({entry.learn_steps:_})",
+            f"from {gap.__module__} import {gap.__name__}", f"{gap.__name__}(model, env)",
+        )):
+            return float(block.output.split()[-1])
+    return None
+
+
 @pytest.mark.parametrize("entry", entries(slow_when="slow"))
 def test_csrl_learns_the_optimum(entry):
     """With its defaults (seed 0) after the entry's ``learn_steps``: the deployment policy's
     shortfall from the optimum over the start states (exact where the dynamics allow)."""
+    shown = card_shortfall(entry)
+    if shown is not None:  # the card's run (DoorKey-8x8, UnlockPickup: minutes each)
+        assert shown <= entry.gap_tolerance
+        return
     model = trained_csrl(entry.id, entry.learn_steps)  # shared with the tests that query the same run
     assert entry.optimality_gap(model, entry.make()) <= entry.gap_tolerance
+
+
+def test_a_card_run_is_recognized_only_as_this_tests_run():
+    """:func:`card_shortfall` finds DoorKey-8x8's and UnlockPickup's runs, and no run of
+    other steps or another env."""
+    for name in ("CSRL/MiniGrid-DoorKey-8x8-v0", "CSRL/MiniGrid-UnlockPickup-v0"):
+        entry = next(e for e in BUNDLED_ENVS if e.id == name)
+        assert card_shortfall(entry) is not None
+        for changed in ({"learn_steps": entry.learn_steps + 1}, {"id": entry.id.replace("-v0", "-v1")}):
+            assert card_shortfall(dataclasses.replace(entry, **changed)) is None
 
 
 # -- the cards and the tables -----------------------------------------------------------------
