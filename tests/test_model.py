@@ -202,6 +202,30 @@ def test_sorted_index_large_domain():
     np.testing.assert_array_equal(u.lookup(np.array(keys, dtype=np.int64)), rows[:5])
 
 
+def test_a_loaded_table_finds_its_rows_and_takes_new_ones(index_mode):
+    """Restoring saved rows at once gives the rows, order and look-ups that counting them one
+    by one gave, and the table goes on counting new parent values (both indexes)."""
+    domain = 64
+    t = TransitionCounts(2, domain)
+    check_mode(t, index_mode)
+    rng = np.random.default_rng(0)
+    keys = rng.permutation(domain)[:20].tolist()
+    for k in keys:
+        t.add(k, k % 3)
+    u = TransitionCounts(2, domain)
+    u.add(5, 1)  # a row before the load, forgotten by it
+    u.load_state_dict(t.state_dict())
+    assert u.keys().tolist() == t.keys().tolist() == keys
+    probe = np.arange(domain, dtype=np.int64)
+    np.testing.assert_array_equal(u.lookup(probe) > 0, t.lookup(probe) > 0)
+    fresh = next(k for k in range(domain) if k not in keys)
+    for table in (t, u):
+        table.add(fresh, 2), table.add(fresh, 2)
+        assert distribution(table, fresh) == {2: 1.0}
+        assert all(distribution(table, k) == {} for k in keys)  # seen once, m = 2: unknown
+    np.testing.assert_array_equal(u.lookup(probe) > 0, t.lookup(probe) > 0)
+
+
 def _reward_row(table: RewardCounts, parent: int):
     row = int(table.lookup(np.array([parent], dtype=np.int64))[0])
     return bool(table.known[row]), float(table.mean_reward[row]), float(table.done_prob[row])
