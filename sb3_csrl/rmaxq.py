@@ -456,19 +456,49 @@ class RMAXQCore:
         """The deployment policy's core: a copy of the counts in which every pair seen at least
         once is known with its empirical model and a pair never seen is worth
         ``min(0, lowest mean reward seen) / (1 - gamma)`` instead of ``V_max`` (no optimism,
-        nothing depends on ``r_max``). Kept until the learner observes again; the learner is
-        not changed."""
+        nothing depends on ``r_max``). Kept between queries: after the learner observes, the
+        next query brings it up to the counts (:meth:`_follow`), unless the lowest mean reward
+        moved (then it is loaded afresh); the learner is not changed."""
         key = (self.steps, self._loads)
         if self._deployed is not None and self._deployed[0] == key:
             return self._deployed[1]
         means = [models.reward_sum[k] / n for models in self.models.values() for k, n in models.visits.items()]
-        twin = RMAXQCore(
-            self.hierarchy, 1, self.gamma, self.r_max, self.tol, self.max_sweeps, state_abstraction=self.state_abstraction,
-            unknown_value=min([0.0, *means]) / (1.0 - self.gamma),
-        )
-        twin.load_state_dict(self.state_dict())
+        unknown_value = min([0.0, *means]) / (1.0 - self.gamma)
+        if self._deployed is not None and self._deployed[0][1] == self._loads and self._deployed[1].v_max == unknown_value:
+            twin = self._deployed[1]
+            twin._follow(self)
+        else:
+            twin = RMAXQCore(
+                self.hierarchy, 1, self.gamma, self.r_max, self.tol, self.max_sweeps, state_abstraction=self.state_abstraction,
+                unknown_value=unknown_value,
+            )
+            twin.load_state_dict(self.state_dict())
         self._deployed = (key, twin)
         return twin
+
+    def _follow(self, learner: RMAXQCore) -> None:
+        """Bring this deployment copy (:meth:`deployed`) up to the learner's counts: each pair
+        whose counts changed since is made known with them, and the cached models that read it
+        are dropped, as :meth:`observe` drops them when a pair becomes known. The models left
+        cached read only pairs that did not change, so this equals a copy loaded afresh; the
+        dropped ones are solved again warm-started (values equal to the tolerance of the exact
+        solves)."""
+        for features, models in learner.models.items():
+            mine = self.models[features]
+            changed = [k for k, n in models.visits.items() if mine.visits.get(k) != n]
+            for k in changed:
+                mine.visits[k] = models.visits[k]
+                mine.reward_sum[k] = models.reward_sum[k]
+                mine.next_counts[k] = dict(models.next_counts[k])
+                mine._make_known(k)
+            for k in changed:
+                s, a = divmod(k, mine.n_actions)
+                for task in self.users[a]:
+                    if self.space[task].features == features:
+                        block = self.block_of[task].get(s)
+                        if block is not None:
+                            self._invalidate(block)
+        self.steps = learner.steps
 
     def deployed_actions(self, states: np.ndarray) -> np.ndarray:
         """The deployment policy's actions for feature vectors [N, n_features] (a query: see :meth:`deployed`)."""

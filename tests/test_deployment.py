@@ -122,3 +122,28 @@ def test_evaluate_policy_and_eval_callback_get_the_deployment_policy():
     model.learn(100, callback=callback, reset_num_timesteps=False)
     assert calls and np.isfinite(callback.last_mean_reward)
     assert np.isfinite(deployed) and model.action_space.contains(int(model.predict(start, deterministic=True)[0]))
+
+
+@pytest.mark.parametrize("state_abstraction", [True, False])
+def test_rmaxq_deployment_copy_follows_the_learner_like_a_fresh_copy(state_abstraction):
+    """R-MAXQ keeps its deployment copy between queries and brings it up to the learner's
+    counts (``RMAXQCore._follow``): at every query its actions are those of a copy loaded
+    afresh, and its values agree with that copy's to the exact solves' rounding."""
+    exact = pickup_place_exact_model()
+    states = exact.features(np.arange(exact.n_states))
+    model = RMAXQ("CSRL/PickupPlace-v0", seed=0, state_abstraction=state_abstraction)
+    followed = 0
+    for _ in range(5):
+        model.learn(400, reset_num_timesteps=False)
+        kept = model.core._deployed
+        actions = model.core.deployed_actions(states)
+        twin = model.core._deployed[1]
+        followed += kept is not None and twin is kept[1]
+        model.core._deployed = None
+        assert np.array_equal(actions, model.core.deployed_actions(states))
+        fresh = model.core._deployed[1]
+        root = model.core.root
+        assert fresh.value[root].keys() == twin.value[root].keys()
+        np.testing.assert_allclose([twin.value[root][s] for s in fresh.value[root]], list(fresh.value[root].values()), rtol=1e-9, atol=1e-9)
+        model.core._deployed = (model.core._deployed[0], twin)
+    assert followed >= 3  # the copy was kept and followed, not rebuilt (a new lowest reward rebuilds it)
