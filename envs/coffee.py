@@ -11,9 +11,7 @@ exact undiscounted return of any deterministic policy within the time limit
 from __future__ import annotations
 
 import itertools
-from contextlib import closing
 from functools import lru_cache
-from io import StringIO
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -22,7 +20,7 @@ from gymnasium import spaces, utils
 
 from .exact import TabularMDP
 from .state_env import FeatureVectorEnv
-from .render import DONE, OUTLINE, PENDING, RENDER_MODES, ROBOT, Grid, check_render_mode, draw_robot, fill_rect, render
+from .render import DONE, OUTLINE, PENDING, RENDER_MODES, ROBOT, Grid, check_render_mode, draw_robot, fill_rect, render, text_picture
 
 if TYPE_CHECKING:  # pragma: no cover
     from sb3_csrl.hierarchy import Hierarchy
@@ -291,11 +289,8 @@ class CoffeeRobotEnv(FeatureVectorEnv):
             f"umbrella {'yes' if umbrella else 'no'} | {'wet' if wet else 'dry'} | coffee {'yes' if coffee else 'no'} | "
             f"user {'wants' if wants else 'does not want'} coffee"
         )
-        if self.last_action is not None:
-            status += f" | last action: {ACTION_NAMES[self.last_action]} ({self.last_reward:+g})"
-        with closing(StringIO()) as out:
-            out.write(line + "\n" + status + "\n")
-            return out.getvalue()
+        last = None if self.last_action is None else f"{ACTION_NAMES[self.last_action]} ({self.last_reward:+g})"
+        return text_picture([line], status, last)
 
     def _render_rgb(self) -> np.ndarray:
         location, raining, umbrella, wet, coffee, wants = (int(v) for v in self._state)

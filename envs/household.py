@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import functools
-from contextlib import closing
-from io import StringIO
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import gymnasium as gym
@@ -26,6 +24,7 @@ from .render import (
     draw_robot,
     fill_rect,
     render,
+    text_picture,
 )
 from .state_env import FeatureVectorEnv
 
@@ -650,12 +649,8 @@ class HouseholdEnv(FeatureVectorEnv):
             f"{REGION_NAMES[REGION[self.cell]].replace('_', ' ')} | done {len(done)}/{N_TASKS}: "
             f"{', '.join(done) if done else '-'}"
         )
-        if self.last_action is not None:
-            status += f" | last action: {ACTION_NAMES[self.last_action]}"
-        with closing(StringIO()) as outfile:
-            outfile.write("\n".join("".join(row) for row in out) + "\n")
-            outfile.write(status + "\n")
-            return outfile.getvalue()
+        last = None if self.last_action is None else ACTION_NAMES[self.last_action]
+        return text_picture(out, status, last)
 
     # -- exact model (factored) ----------------------------------------------------------
 

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import functools
-from contextlib import closing
-from io import StringIO
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -31,6 +29,7 @@ from .render import (
     fill_rect,
     outline_rect,
     render,
+    text_picture,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -474,12 +473,8 @@ class PickupPlaceEnv(FeatureVectorEnv):
             f"robot ({x}, {y}) | object {where} (from {LANDMARK_LETTERS[self.object]}) | "
             f"destination {LANDMARK_LETTERS[self.destination]}"
         )
-        if self.last_action is not None:
-            status += f" | last action: {ACTION_NAMES[self.last_action]}"
-        with closing(StringIO()) as outfile:
-            outfile.write("\n".join("".join(row) for row in out) + "\n")
-            outfile.write(status + "\n")
-            return outfile.getvalue()
+        last = None if self.last_action is None else ACTION_NAMES[self.last_action]
+        return text_picture(out, status, last)
 
     # -- exact model ---------------------------------------------------------------------
 

@@ -18,9 +18,7 @@ import functools
 import itertools
 import math
 from collections import deque
-from contextlib import closing
 from functools import lru_cache
-from io import StringIO
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -43,7 +41,7 @@ from .pickup_place import (
     draw_pickup_place,
     map_position,
 )
-from .render import RENDER_MODES, check_render_mode, render
+from .render import RENDER_MODES, check_render_mode, render, text_picture
 from .state_env import FeatureVectorEnv
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -366,12 +364,8 @@ class PickupPlaceNEnv(FeatureVectorEnv):
         for j, (obj, status, dest) in enumerate(objects, start=1):
             where = ("waiting", "held", "delivered")[status]
             parts.append(f"{j}: {LANDMARK_LETTERS[obj]}->{LANDMARK_LETTERS[dest]} {where}")
-        if self.last_action is not None:
-            parts.append(f"last action: {self.action_names[self.last_action]}")
-        with closing(StringIO()) as outfile:
-            outfile.write("\n".join("".join(row) for row in out) + "\n")
-            outfile.write(" | ".join(parts) + "\n")
-            return outfile.getvalue()
+        last = None if self.last_action is None else self.action_names[self.last_action]
+        return text_picture(out, " | ".join(parts), last)
 
     # -- exact values ----------------------------------------------------------------------
 
@@ -706,26 +700,13 @@ def pickup_place_n_hierarchy(n_objects: int) -> Hierarchy:
     n = _check_n_objects(n_objects)
     nodes: list[Task | Fragment] = []
     for j in range(1, n + 1):
-        nodes.append(
-            Task(
-                f"get_{j}",
-                features=["robot", f"object_{j}", f"status_{j}"],
-                actions=[f"pickup_{j}"],
-                input={f"status_{j}": WAITING},
-                goal={f"status_{j}": HELD},
-                children=["navigate"],
-            )
-        )
-        nodes.append(
-            Task(
-                f"put_{j}",
-                features=["robot", f"status_{j}", f"destination_{j}"],
-                actions=[f"putdown_{j}"],
-                input={f"status_{j}": HELD},
-                goal={f"status_{j}": DELIVERED},
-                children=["navigate"],
-            )
-        )
+        # (name, features, action, the status it runs in, the status it ends in)
+        for name, features, action, start, end in (
+            (f"get_{j}", ["robot", f"object_{j}", f"status_{j}"], f"pickup_{j}", WAITING, HELD),
+            (f"put_{j}", ["robot", f"status_{j}", f"destination_{j}"], f"putdown_{j}", HELD, DELIVERED),
+        ):
+            status = f"status_{j}"
+            nodes.append(Task(name, features, [action], goal={status: end}, input={status: start}, children=["navigate"]))
     nodes.append(Fragment("navigate", features=["robot"], actions=list(MOVE_NAMES)))
     return Hierarchy(
         features=pickup_place_n_features(n),

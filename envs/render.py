@@ -95,6 +95,14 @@ def render(env: gym.Env) -> str | np.ndarray | None:
     raise AssertionError("unreachable")  # pragma: no cover
 
 
+def text_picture(rows: Sequence[Sequence[str]], status: str, last_action: str | None = None) -> str:
+    """The ``"ansi"`` picture: the map's ``rows`` of (coloured) characters, then one status line
+    that ends in ``| last action: ...`` once an action was taken (gymnasium's taxi layout)."""
+    if last_action is not None:
+        status += f" | last action: {last_action}"
+    return "".join("".join(row) + "\n" for row in rows) + status + "\n"
+
+
 # -- drawing ---------------------------------------------------------------------------------
 
 
