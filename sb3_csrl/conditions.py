@@ -3,18 +3,21 @@
 A condition is plain data on named feature values, so that hierarchies serialize to JSON
 and travel inside a saved model: ``{"held": 0, "robot": [3, 4]}`` means held == 0 AND robot
 in {3, 4}; ``{"any": [c1, c2]}`` is an OR, ``{"not": c}`` a negation, ``None`` is always
-true. :func:`condition_mask` evaluates one over many states at once.
+true. :func:`condition_mask` evaluates one over many states at once; :class:`TruthTable` holds
+one's truth over every value of the few features it reads, for conditions asked of many states
+again and again (Algorithm 2's ``applicable_fn``).
 """
 
 from __future__ import annotations
 
 import base64
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, Union
+from typing import Any, NamedTuple, Union
 
 import numpy as np
 
 from sb3_csrl.errors import HierarchyError
+from sb3_csrl.tabular import mixed_radix
 
 #: A condition on feature values. ``{"held": 0, "robot": [3, 4]}`` means held == 0 AND
 #: robot in {3, 4}; ``{"any": [c1, c2]}`` is an OR, ``{"not": c}`` a negation, ``None`` is
@@ -69,6 +72,44 @@ def condition_mask(cond: Condition, columns: Mapping[str, np.ndarray], size: int
         else:
             mask &= columns[key] == int(value)
     return mask
+
+
+#: The most combinations of feature values a :class:`TruthTable` covers (64k booleans).
+TRUTH_TABLE_SIZE = 1 << 16
+
+
+class TruthTable(NamedTuple):
+    """A truth over states that reads only the features ``positions``: ``table[code]``, where
+    ``code`` is the mixed-radix code (``strides``) of a state's values of those features."""
+
+    positions: np.ndarray  # int64 [k]: the features read, by position in the state vector
+    strides: np.ndarray  # int64 [k]
+    table: np.ndarray  # bool [prod of the features' cardinalities]
+
+    def __call__(self, states: np.ndarray) -> np.ndarray:
+        """The truth at each row of ``states`` [N, n_features] (any integer dtype), as a bool [N]."""
+        return self.table[states[:, self.positions] @ self.strides]
+
+
+def truth_table(
+    truth: Callable[[Mapping[str, np.ndarray], int], np.ndarray],
+    names: Sequence[str],
+    nvec: Sequence[int],
+    positions: Sequence[int],
+    limit: int = TRUTH_TABLE_SIZE,
+) -> TruthTable | None:
+    """The :class:`TruthTable` of ``truth(columns, size)`` (vectorized like :func:`condition_mask`,
+    and reading only the features ``positions`` of ``names``), found by asking it of every
+    combination of those features' values once; ``None`` if there are more than ``limit``."""
+    positions = sorted(set(int(p) for p in positions))
+    sizes = [int(nvec[p]) for p in positions]
+    size = int(np.prod(sizes, dtype=np.float64)) if sizes else 1
+    if size > limit:
+        return None
+    combos = np.indices(sizes, dtype=np.int64).reshape(len(sizes), size)  # C order: the last feature fastest
+    strides = mixed_radix(sizes)
+    table = np.asarray(truth({names[p]: combos[i] for i, p in enumerate(positions)}, size), dtype=bool)
+    return TruthTable(np.array(positions, dtype=np.int64), strides, np.broadcast_to(table, (size,)).copy())
 
 
 def condition_to_json(cond: Condition) -> Any:

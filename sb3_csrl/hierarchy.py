@@ -37,10 +37,12 @@ from sb3_csrl.conditions import (  # noqa: F401  (condition_features, condition_
     condition_satisfiable,
     condition_to_json,
     PseudoReward,
+    TruthTable,
     check_pseudo_reward,
     describe_pseudo_reward,
     pseudo_reward_from_json,
     pseudo_reward_to_json,
+    truth_table,
 )
 from sb3_csrl.errors import HierarchyError
 from sb3_csrl.tabular import mixed_radix  # noqa: F401  (the strides of a task's states: model.py, parents.py use them from here)
@@ -229,9 +231,52 @@ class Hierarchy(NamedSpaces):
 
     def can_start(self, tasks: Sequence[Task], states: np.ndarray) -> np.ndarray:
         """Mask [N, len(tasks)]: the task's input set holds, its goal does not and, for a
-        composite task, one of its children can start (else it would end at once)."""
-        cols, n = self.columns(states), states.shape[0]
-        return np.stack([self._can_start(t, cols, n) for t in tasks], axis=1)
+        composite task, one of its children can start (else it would end at once).
+
+        A task whose conditions read few features is looked up in its :class:`TruthTable`
+        (:meth:`start_table`); the others are evaluated on ``states`` as int64 columns."""
+        n = states.shape[0]
+        out = np.empty((n, len(tasks)), dtype=bool)
+        cols = None
+        for i, task in enumerate(tasks):
+            table = self.start_table(task.name)
+            if table is not None:
+                out[:, i] = table(states)
+                continue
+            if cols is None:
+                cols = self.columns(np.asarray(states, dtype=np.int64))
+            out[:, i] = self._can_start(task, cols, n)
+        return out
+
+    def start_table(self, name: str) -> TruthTable | None:
+        """:meth:`can_start` of task ``name`` as a :class:`TruthTable` over the features its
+        conditions and its child tasks' read, built once (``_can_start`` asked of every value
+        of those features, so the same truth); ``None`` where a condition is a callable or the
+        features have too many values."""
+        if name not in self._start_tables:
+            read, task = self._start_features(name), self._by_name[name]
+            self._start_tables[name] = None if read is None else truth_table(
+                lambda cols, n: self._can_start(task, cols, n), list(self.features), self.nvec, [self._feature_index[f] for f in read]
+            )
+        return self._start_tables[name]
+
+    def _start_features(self, name: str) -> set[str] | None:
+        """The features :meth:`can_start` of ``name`` reads: the input and goal features of it
+        and of every task below it; ``None`` if one of those conditions is a callable."""
+        read: set[str] = set()
+        stack, seen = [name], set()
+        while stack:
+            node = self._by_name[stack.pop()]
+            if node.name in seen or not isinstance(node, Task):
+                continue
+            seen.add(node.name)
+            for cond in (node.input, node.goal):
+                features = condition_features(cond)
+                if features is None:
+                    return None
+                read |= features
+            stack.extend(node.children)
+        return read
 
     def _can_start(self, task: Task, cols: Mapping[str, np.ndarray], n: int) -> np.ndarray:
         """:meth:`can_start` for one task, bottom-up over its child tasks with an explicit
@@ -427,6 +472,7 @@ class Hierarchy(NamedSpaces):
     # -- components and parents (Definitions 3, 4; Algorithm 1 lines 3-9) ---------------
 
     def _derive(self) -> None:
+        self._start_tables: dict[str, TruthTable | None] = {}  # can_start's, built when first asked
         self._node_features = {
             n.name: tuple(sorted(self._feature_index[f] for f in set(n.features))) for n in self.nodes
         }

@@ -33,7 +33,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 from numba import njit
 
-from sb3_csrl.conditions import pseudo_reward_values
+from sb3_csrl.conditions import condition_features, pseudo_reward_values, truth_table
 from sb3_csrl.hierarchy import Hierarchy, Task, condition_mask
 from sb3_csrl.model import FactoredModel, NodeModel, check_saved
 from sb3_csrl.planning import goal_slacks
@@ -310,15 +310,22 @@ class StateIndex:
 
     def bound(self, max_entries: int) -> None:
         """Clear the index whole (and with it, through ``generation``, every row table) if it
-        holds more than ``max_entries`` states and no construction is under way."""
+        holds more than ``max_entries`` states, no construction is under way and the clearing
+        frees at least half of them: the states the warm-start values keep (at most
+        ``max_entries``, their store's bound) would otherwise be renumbered at every construction
+        once they fill the bound. So the index holds at most twice ``max_entries`` states."""
         if len(self) > max_entries and not self.active:
             a = self.arrays
             keep = np.zeros(0, dtype=np.int64) if self.kept is None else self.kept.ids(len(self))
+            if 2 * len(keep) > len(self):
+                return
             a.digits[: len(keep)] = a.digits[keep]
             a.slots.fill(-1)
             _rehash(a.digits, len(keep), a.slots)
             a.count[0] = len(keep)
-            self.masked = 0
+            # the kept states keep their masks (ids in order: those below ``masked`` have them)
+            self.applicable[: len(keep)], self.finished[: len(keep)] = self.applicable[keep], self.finished[keep]
+            self.masked = int(np.searchsorted(keep, self.masked))
             self.generation += 1
             if self.kept is not None:
                 self.kept.renumber(keep)
@@ -362,7 +369,7 @@ class StateIndex:
             size = max(n, 2 * len(self.finished))
             self.applicable = np.resize(self.applicable, (size, self.applicable.shape[1]))
             self.finished = np.resize(self.finished, size)
-        arr = self.arrays.digits[self.masked : n].astype(np.int64)
+        arr = self.arrays.digits[self.masked : n]
         self.applicable[self.masked : n] = self.selection.applicable(arr)
         self.finished[self.masked : n] = self.selection.finished(arr)
         self.masked = n
@@ -993,8 +1000,8 @@ class OutcomeCache:
     - **Bound.** Each store (outcomes, values) is cleared whole when it holds more than
       ``max_cache`` entries, before its next entry. This changes behaviour only on overflow (the
       benchmarks never reach it). The applicability memo (:class:`StateIndex`, pure) is cleared
-      whole beyond ``max_cache`` states, but only between constructions, and every row table
-      with it; that changes nothing but what is read again.
+      whole beyond ``max_cache`` states, but only between constructions and where that frees
+      half of them, and every row table with it; that changes nothing but what is read again.
 
     With ``refresh`` False (SMDP-RMAX: outcomes are functions of frozen executions) the model
     epoch does not apply: outcomes change only by :meth:`forget`.
@@ -1302,6 +1309,10 @@ class TaskSelection:
         self.goal_directed = bool(core.goal_directed and self.goal is not None)
         self.slack, self.reach_slack = goal_slacks(core.tol, core.gamma) if self.goal_directed else (1e-9, 1e-9)
         self.pseudo_reward = None if parent == "root" else h.node(parent).pseudo_reward
+        goal_features = condition_features(self.goal)
+        self.goal_table = None if goal_features is None else truth_table(  # finished's, where the goal reads few features
+            lambda cols, n: condition_mask(self.goal, cols, n), list(h.features), h.nvec, [h.feature_index(f) for f in goal_features]
+        )
         self.cache = OutcomeCache(core.max_cache, self.refresh)
         # pure memo: state -> id, its (applicable, finished); a clearing keeps the warm-start values' states
         self.states = StateIndex(self, len(h.features), len(self.children), wide=int(np.max(h.nvec, initial=0)) > 2**31 - 1)
@@ -1344,7 +1355,9 @@ class TaskSelection:
         """Mask [N]: the parent's goal holds (its SMDP ends there)."""
         if self.goal is None:
             return np.zeros(states.shape[0], dtype=bool)
-        return condition_mask(self.goal, self.core.hierarchy.columns(states), states.shape[0])
+        if self.goal_table is not None:
+            return self.goal_table(states)
+        return condition_mask(self.goal, self.core.hierarchy.columns(np.asarray(states, dtype=np.int64)), states.shape[0])
 
     def masks(self, state: State) -> tuple[np.ndarray, bool]:
         """(applicable children, parent goal holds) at one state; the conditions never change,

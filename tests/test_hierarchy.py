@@ -572,3 +572,49 @@ def test_merge_fragments_shares_experience_between_same_shaped_tasks():
     to_0.plan()
     to_4.plan()
     np.testing.assert_array_equal(to_4.known[1:, 0], True)  # to_4 knows every `left` it never took
+
+
+# --------------------------------------------------------------------------------------
+# can_start through truth tables
+# --------------------------------------------------------------------------------------
+
+
+def _columns_can_start(h: Hierarchy, states: np.ndarray) -> np.ndarray:
+    cols = h.columns(states.astype(np.int64))
+    return np.stack([h._can_start(t, cols, len(states)) for t in h.tasks], axis=1)
+
+
+def _random_states(h: Hierarchy, n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.stack([rng.integers(0, k, n) for k in h.nvec], axis=1).astype(np.int32)
+
+
+def test_can_start_looks_up_the_same_truth_as_the_conditions():
+    features = {"a": 3, "b": 4, "c": 5, "big": 70_000}
+    nodes = [
+        Task("outer", ["a", "b", "c"], ["x"], goal={"any": [{"a": 2}, {"not": {"b": [0, 1]}}]}, children=["inner", "other"]),
+        Task("inner", ["a", "c"], ["y"], goal={"c": 4}, input={"a": [0, 1]}),
+        Task("other", ["b", "c"], ["z"], goal={"b": 3}, input={"not": {"c": 0}}),
+        Task("wide", ["big", "a"], ["x"], goal={"big": 5}),  # 210,000 values: no table
+        Task("coded", ["a", "b"], ["y"], goal=lambda cols: cols["a"] + cols["b"] == 3),  # a callable: no table
+    ]
+    h = Hierarchy(features, ["x", "y", "z"], nodes, root=["outer", "wide", "coded"])
+    assert h.start_table("outer").table.size == 60  # a, b, c: its own goal and its children's conditions
+    assert h.start_table("inner").table.size == 15  # a, c
+    assert h.start_table("wide") is None and h.start_table("coded") is None
+    states = _random_states(h, 5000)
+    states[:100, 3] = 5  # some where wide's goal holds
+    got = h.can_start(h.tasks, states)
+    assert got.any(axis=0).all() and not got.all(axis=0).any()  # every column has both truths
+    np.testing.assert_array_equal(got, _columns_can_start(h, states))
+    np.testing.assert_array_equal(h.can_start(h.tasks, states.astype(np.int64)), got)
+
+
+def test_bundled_hierarchies_look_up_the_same_truth_as_the_conditions():
+    from csrl_envs.household import household_hierarchy
+    from csrl_envs.pickup_place_n import pickup_place_n_hierarchy
+
+    for h in (taxi(), taxi(with_fragment=False), household_hierarchy(), pickup_place_n_hierarchy(3)):
+        assert all(h.start_table(t.name) is not None for t in h.tasks)
+        states = _random_states(h, 3000, seed=1)
+        np.testing.assert_array_equal(h.can_start(h.tasks, states), _columns_can_start(h, states))

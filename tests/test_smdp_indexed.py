@@ -10,7 +10,7 @@ import zlib
 import numpy as np
 import pytest
 
-from sb3_csrl.smdp import SMDP, Budget, Row, RowTable, StateIndex, _child_arrays, construct_indexed, construct_smdp
+from sb3_csrl.smdp import SMDP, Budget, Row, RowTable, StateIndex, WarmValues, _child_arrays, construct_indexed, construct_smdp
 
 NVEC = np.array([4, 3, 4])
 FEATURES = [np.array([0, 1]), np.array([2]), np.array([1, 2])]  # children 0 and 1 projected, 2 keyed by full states
@@ -145,3 +145,42 @@ def test_rows_read_once_are_not_read_again_and_a_cleared_index_drops_them():
     index.bound(0)  # the index is cleared: the table's rows go with it
     construct_indexed(start, Counting(graph, store, sims), index, table, children, budget)
     assert reads
+
+
+def _filled_index(graph: Graph, n_states: int) -> StateIndex:
+    index = StateIndex(graph, 3, 3)
+    for s in [(a, b, c) for a in range(4) for b in range(3) for c in range(4)][:n_states]:
+        index.intern(s)
+    index.fill()
+    return index
+
+
+def test_a_cleared_index_keeps_the_masks_of_the_states_it_keeps():
+    graph = Graph(5)
+    index = _filled_index(graph, 40)
+    index.kept = WarmValues()
+    ids = np.array([3, 7, 8, 20, 31])
+    index.kept.put(ids, np.arange(5.0), np.zeros(5))
+    states = [index.state(int(i)) for i in ids]
+    index.bound(10)  # 40 states over the bound, 5 kept: cleared
+    assert (len(index), index.generation, index.masked) == (5, 1, 5)
+    assert [index.state(i) for i in range(5)] == states  # renumbered in order
+    want = graph.applicable(np.array(states))
+    np.testing.assert_array_equal(index.applicable[:5], want)  # the masks moved with their states
+    np.testing.assert_array_equal(index.finished[:5], graph.finished(np.array(states)))
+    assert [index.find(s) for s in states] == [0, 1, 2, 3, 4]
+
+
+def test_an_index_is_not_cleared_for_less_than_half_of_its_states():
+    graph = Graph(6)
+    index = _filled_index(graph, 40)
+    index.kept = WarmValues()
+    index.kept.put(np.arange(21), np.zeros(21), np.zeros(21))
+    index.bound(10)  # 21 of 40 kept: a clearing would free less than half
+    assert (len(index), index.generation) == (40, 0)
+    index.kept = WarmValues()
+    index.kept.put(np.arange(20), np.zeros(20), np.zeros(20))
+    index.bound(10)  # 20 of 40: cleared
+    assert (len(index), index.generation) == (20, 1)
+    index.bound(10)  # the kept 20 alone are over the bound, but all of them are kept
+    assert (len(index), index.generation) == (20, 1)
