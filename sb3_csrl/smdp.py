@@ -243,7 +243,9 @@ class StateArrays(NamedTuple):
     count: np.ndarray  # int64 [1]: ids in use
 
 
-@njit(cache=True)
+# Inlined into the kernels that call them (``inline="always"``): a compiled call that is not inlined
+# copies its bundles of arrays by value.
+@njit(cache=True, inline="always")
 def _state_slot(states, row):
     """The slot holding ``row``'s id, or the empty slot where it would go; and the id (-1: none)."""
     h = 1469598103934665603
@@ -266,7 +268,7 @@ def _state_slot(states, row):
         s = (s + 1) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _intern_state(states, row):
     """The id of ``row`` (a new one if it is new; the caller leaves room for it)."""
     s, sid = _state_slot(states, row)
@@ -402,7 +404,7 @@ class RowArrays(NamedTuple):
     sizes: np.ndarray  # int64 [5]: rows, targets, digits, keys in use, live keys
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _row_key(sid, i, states, child):
     """The key of (state ``sid``, child ``i``): as the store keys its outcome (the projected
     state where the child is projected, else the full state, here its id)."""
@@ -415,7 +417,7 @@ def _row_key(sid, i, states, child):
     return -(sid * n_children + i) - 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _row_slot(keys, key):
     """The slot holding ``key``, or the empty slot where it would go."""
     mask = len(keys) - 1
