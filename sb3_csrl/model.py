@@ -26,7 +26,7 @@ from __future__ import annotations
 import copy
 import operator
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -489,16 +489,16 @@ class FactoredModel:
         self.structure_version += 1
         tables = [(f"transition.{k}.{a}.", table) for (k, a), table in self.transitions.items()]
         tables += [(f"reward.{a}.", table) for a, table in enumerate(self.rewards)]
+        groups = _by_table(state)
         for prefix, table in tables:  # every table checked before any is restored
             try:
-                table.check_state({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
+                table.check_state(groups.get(prefix, {}))
             except (ValueError, KeyError) as e:
                 raise ValueError(f"model.{prefix}{str(e).strip(chr(39))}") from None
         for prefix, table in tables:
-            table.load_state_dict({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
+            table.load_state_dict(groups.get(prefix, {}))
         for (k, a), learner in self.parents.items():
-            prefix = f"parents.{k}.{a}."
-            learner.load_state_dict({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})
+            learner.load_state_dict(groups.get(f"parents.{k}.{a}.", {}))
         self.sources = {key: self._source(key) for key in self.transitions}
         self.sources_version += 1
         self.changes = {key: n + 1 for key, n in self.changes.items()}
@@ -510,6 +510,16 @@ class FactoredModel:
         rows that became known, of known rows re-weighted, of parent-subset switches, and the
         nodes' thresholds summed (one more per raise)."""
         return (self.structure_version, self.reweights, self.sources_version, sum(node.m_local for node in self.subscribers))
+
+
+def _by_table(state: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """The entries of a :meth:`FactoredModel.state_dict` by table, in one pass: ``"transition.K.A."``,
+    ``"reward.A."`` or ``"parents.K.A."`` -> {the entry's name after it: array}."""
+    groups: dict[str, dict[str, Any]] = {}
+    for name, arr in state.items():
+        parts = name.split(".", 3 if name.startswith(("transition.", "parents.")) else 2)
+        groups.setdefault(".".join(parts[:-1]) + ".", {})[parts[-1]] = arr
+    return groups
 
 
 class NodeModel:
