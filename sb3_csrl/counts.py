@@ -60,11 +60,9 @@ def check_saved(name: str, value: Any, low: float | None = None, high: float | N
 
 
 # -- the compiled count updates (one per kind of table) --------------------------------------------
-# The helpers below are inlined into count_step (``inline="always"``): a compiled call that is not
-# inlined passes every array by value, which cost more than the update itself.
 
 
-@njit(cache=True)  # recursive: never inlined
+@njit(cache=True)
 def pairwise_sum(a: np.ndarray, start: int, n: int) -> float:
     """``a[start:start + n].sum()`` as numpy sums float64 (pairwise, 8 accumulators), so that
     a compiled update publishes exactly what the array expression did."""
@@ -97,7 +95,7 @@ def pairwise_sum(a: np.ndarray, start: int, n: int) -> float:
     return pairwise_sum(a, start, half) + pairwise_sum(a, start + half, n - half)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def find_slot(values, counts, row, value):
     """``(slot, used)``: the slot of ``value`` in the row (-1: not seen from it) and the slots the
     row uses (they fill in order: the first empty one ends them)."""
@@ -112,7 +110,7 @@ def find_slot(values, counts, row, value):
     return slot, used
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def claim_slot(values, row, value, used, t, width):
     """Put a value first seen from the row in its first free slot ``used`` (the table ``t``'s
     width grows with it); returns the slot."""
@@ -122,7 +120,7 @@ def claim_slot(values, row, value, used, t, width):
     return used
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def count_transition(t, row, value, m, delta, total, values, counts, probs, known, n_known, width, scratch) -> int:
     """Count one transition of table ``t`` from its row ``row`` to next value ``value``
     (Algorithm 1, lines 26-27). Returns ``NO_SLOT`` (nothing counted) when the row has no
@@ -157,7 +155,7 @@ def count_transition(t, row, value, m, delta, total, values, counts, probs, know
     return flags | CHANGED
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def count_reward(
     t, row, reward, terminated, outcome, m, delta, learned_termination, total, known, n_known, width,
     reward_sum, reward_scale, done_sum, mean_reward, done_prob, outcomes, outcome_n, outcome_done, outcome_prob, outcome_published,
@@ -621,7 +619,7 @@ RAISED = 4
 known there, see :meth:`sb3_csrl.model.NodeModel.raise_threshold`)."""
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _parent_value(state, feat, stride, n):
     value = 0
     for i in range(n):
@@ -629,7 +627,7 @@ def _parent_value(state, feat, stride, n):
     return value
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _has_slot(values, counts, row, value):
     """The row saw ``value`` already, or has a free slot for it."""
     slot, used = find_slot(values, counts, row, value)

@@ -295,9 +295,7 @@ def simulate_task(
     return TaskOutcome(True, out.states[:n_done], out.durations[:n_done], out.returns[:n_done], out.ended[:n_done])
 
 
-# The helpers of _simulate are inlined into it (``inline="always"``): a compiled call that is not
-# inlined copies the model bundles (``root``, ``node``) by value.
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _node_state(node, s):  # pragma: no cover - compiled
     """Index of the full state ``s`` in the node's state space (for lines 5 and 11)."""
     ns = 0
@@ -306,7 +304,7 @@ def _node_state(node, s):  # pragma: no cover - compiled
     return ns
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _reward_row(root, a, s):  # pragma: no cover - compiled
     """Line 5, ``R_i(s, a)``: the packed reward row of action ``a`` at ``s`` (-1: never seen)."""
     pv = 0
@@ -316,7 +314,7 @@ def _reward_row(root, a, s):  # pragma: no cover - compiled
     return -1 if row == 0 else root.r_row_offset[a] + row
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _sample_components(root, a, s, s2, in_task, m_task, m_outside):  # pragma: no cover - compiled
     """Line 6, SampleRootTransition: every component's next value into ``s2``, drawn from its
     factor given its parent values. Returns (fictitious, stochastic): a component of the task
@@ -355,7 +353,7 @@ def _sample_components(root, a, s, s2, in_task, m_task, m_outside):  # pragma: n
     return False, stochastic
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _termination(root, a, r_row, s2):  # pragma: no cover - compiled
     """Line 6, the end of the episode: the probability that the step of reward row ``r_row``
     that landed on ``s2`` ends it (learned per landing value, :class:`sb3_csrl.model.RewardCounts`)."""

@@ -243,9 +243,7 @@ class StateArrays(NamedTuple):
     count: np.ndarray  # int64 [1]: ids in use
 
 
-# Inlined into the kernels that call them (``inline="always"``): a compiled call that is not inlined
-# copies its bundles of arrays by value.
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _state_slot(states, row):
     """The slot holding ``row``'s id, or the empty slot where it would go; and the id (-1: none)."""
     h = 1469598103934665603
@@ -268,7 +266,7 @@ def _state_slot(states, row):
         s = (s + 1) & mask
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _intern_state(states, row):
     """The id of ``row`` (a new one if it is new; the caller leaves room for it)."""
     s, sid = _state_slot(states, row)
@@ -404,7 +402,7 @@ class RowArrays(NamedTuple):
     sizes: np.ndarray  # int64 [5]: rows, targets, digits, keys in use, live keys
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _row_key(sid, i, states, child):
     """The key of (state ``sid``, child ``i``): as the store keys its outcome (the projected
     state where the child is projected, else the full state, here its id)."""
@@ -417,7 +415,7 @@ def _row_key(sid, i, states, child):
     return -(sid * n_children + i) - 1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _row_slot(keys, key):
     """The slot holding ``key``, or the empty slot where it would go."""
     mask = len(keys) - 1
@@ -844,19 +842,34 @@ class SolvedSMDP:
         return dict(zip(owner[first].tolist(), np.asarray(self.smdp.row_child, dtype=np.int64)[rows[first]].tolist()))
 
 
-def _sweep(
-    backup: Callable[[np.ndarray], np.ndarray], start: np.ndarray, owners: np.ndarray, starts: np.ndarray, tol: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Iterate ``V(s) = max over the rows of s of backup(V)`` from ``start`` (not changed) until no
-    value moves by ``tol`` (at most 10,000 sweeps); returns the values and the last sweep's rows."""
-    values = start
+@njit(cache=True)
+def _sweep(start, owners, starts, const, failed, fail_value, eligible, edge_row, edge_target, edge_weight, tol):
+    """Iterate ``V(s) = max over the rows of s of Q(V)`` from ``start`` (not changed) until no
+    value moves by ``tol`` (at most 10,000 sweeps); returns the values and the last sweep's rows.
+    ``Q(V)[row] = const[row] + sum over the row's edges of weight * V[target]`` (in edge order,
+    as ``np.bincount`` sums), ``fail_value`` on a failed row, -1 on a row not ``eligible`` (an
+    empty ``eligible``: every row is)."""
+    n_rows, n_owners = const.shape[0], owners.shape[0]
+    values = start.copy()
+    rows = np.empty(n_rows)
     for _ in range(10_000):
-        rows = backup(values)
-        new = values.copy()
-        new[owners] = np.maximum.reduceat(rows, starts)
-        converged = np.max(np.abs(new - values)) < tol
-        values = new
-        if converged:
+        rows[:] = 0.0
+        for e in range(edge_row.shape[0]):
+            rows[edge_row[e]] += edge_weight[e] * values[edge_target[e]]
+        for r in range(n_rows):
+            rows[r] = fail_value if failed[r] else const[r] + rows[r]
+            if eligible.shape[0] and not eligible[r]:
+                rows[r] = -1.0
+        moved = 0.0
+        for i in range(n_owners):
+            end = starts[i + 1] if i + 1 < n_owners else n_rows
+            best = rows[starts[i]]
+            for r in range(starts[i] + 1, end):
+                if rows[r] > best:
+                    best = rows[r]
+            moved = max(moved, abs(best - values[owners[i]]))
+            values[owners[i]] = best
+        if moved < tol:
             break
     return values, rows
 
@@ -881,23 +894,18 @@ def solve_smdp(smdp: SMDP, v0: StartValues, settings: SolveSettings) -> SolvedSM
     owners = row_state[starts]
     counts = np.diff(np.r_[starts, len(row_state)])
 
-    def value_backup(v: np.ndarray) -> np.ndarray:
-        # Q(s, i) = R(s, i) + sum over s' of E[gamma^tau; s'] V(s') (Algorithm 2's R and P)
-        q = row_const + np.bincount(edge_row, weights=edge_weight * v[edge_target], minlength=len(row_state))
-        q[failed] = settings.v_max  # R(s, i) = R_max with P(s|s, i) = 1
-        return q
-
-    values, q = _sweep(value_backup, values, owners, starts, settings.tol)
+    # Q(s, i) = R(s, i) + sum over s' of E[gamma^tau; s'] V(s') (Algorithm 2's R and P); a failed
+    # pair: R(s, i) = R_max with P(s|s, i) = 1, worth v_max
+    every = np.zeros(0, dtype=bool)
+    values, q = _sweep(values, owners, starts, row_const, failed, settings.v_max, every, edge_row, edge_target, edge_weight, settings.tol)
     best = np.repeat(np.maximum.reduceat(q, starts), counts)
     if settings.goal_directed:  # then the reach, among the children within slack of the best Q
         eligible = q >= best - settings.slack
 
-        def reach_backup(r: np.ndarray) -> np.ndarray:
-            q_reach = np.bincount(edge_row, weights=edge_weight * r[edge_target], minlength=len(row_state))
-            q_reach[failed] = settings.reach_unknown
-            return np.where(eligible, q_reach, -1.0)
-
-        reach, masked = _sweep(reach_backup, reach, owners, starts, settings.tol_reach)
+        no_reward = np.zeros(len(row_state))
+        reach, masked = _sweep(
+            reach, owners, starts, no_reward, failed, settings.reach_unknown, eligible, edge_row, edge_target, edge_weight, settings.tol_reach,
+        )
         top = eligible & (masked >= np.repeat(np.maximum.reduceat(masked, starts), counts) - settings.reach_slack)
     else:
         top = q >= best - 1e-9

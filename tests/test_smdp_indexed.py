@@ -184,3 +184,44 @@ def test_an_index_is_not_cleared_for_less_than_half_of_its_states():
     assert (len(index), index.generation) == (20, 1)
     index.bound(10)  # the kept 20 alone are over the bound, but all of them are kept
     assert (len(index), index.generation) == (20, 1)
+
+
+def _numpy_sweep(start, owners, starts, const, failed, fail_value, eligible, edge_row, edge_target, edge_weight, tol):
+    """The sweep as numpy array expressions (what the kernel replaced), for the comparison below."""
+    values = start
+    for _ in range(10_000):
+        rows = const + np.bincount(edge_row, weights=edge_weight * values[edge_target], minlength=len(const))
+        rows[failed] = fail_value
+        if len(eligible):
+            rows = np.where(eligible, rows, -1.0)
+        new = values.copy()
+        new[owners] = np.maximum.reduceat(rows, starts)
+        converged = np.max(np.abs(new - values)) < tol
+        values = new
+        if converged:
+            break
+    return values, rows
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_sweep_computes_what_the_array_expressions_did(seed):
+    from sb3_csrl.smdp import _sweep
+
+    rng = np.random.default_rng(seed)
+    n_states, per_state = 40, rng.integers(1, 4, 40)
+    row_state = np.repeat(np.arange(n_states), per_state)
+    starts = np.flatnonzero(np.r_[True, row_state[1:] != row_state[:-1]])
+    n_rows = len(row_state)
+    edge_row = np.sort(rng.integers(0, n_rows, 5 * n_rows))
+    edge_target = rng.integers(0, n_states + 5, len(edge_row))  # beyond the states: the frontier's values
+    edge_weight = rng.random(len(edge_row)) * 0.9 / 5
+    const, failed = rng.normal(size=n_rows), rng.random(n_rows) < 0.1
+    eligible = rng.random(n_rows) < 0.8 if seed % 2 else np.zeros(0, dtype=bool)
+    start = rng.normal(size=n_states + 5)
+    args = (start, np.arange(n_states), starts, const, failed, 7.5, eligible, edge_row, edge_target, edge_weight, 1e-9)
+    kept = start.copy()
+    values, rows = _sweep(*args)
+    want_values, want_rows = _numpy_sweep(*args)
+    np.testing.assert_array_equal(values, want_values)  # bit for bit
+    np.testing.assert_array_equal(rows, want_rows)
+    np.testing.assert_array_equal(start, kept)  # the start is not changed
