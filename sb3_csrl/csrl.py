@@ -63,8 +63,10 @@ class CSRL(TabularModelBased):
     :param smdp_refresh: real steps after which cached simulations are redone (they are
         also redone whenever a pair becomes known)
     :param max_smdp_states: states one task-selection SMDP expands at most
-    :param max_cache: entries one parent node caches at most (simulated outcomes, applicable
-        tasks, values per state); a cache that grows beyond it is emptied and refilled
+    :param max_cache: entries one parent node caches at most (simulated outcomes, values per
+        state); a cache that grows beyond it is emptied and refilled. The states whose applicable
+        tasks it memoizes are cleared beyond it too, keeping those with values, once that frees
+        half of them (so at most twice as many)
     :param stuck_patience: steps a running task may go without learning anything before its
         threshold m is raised by one for that task (``None``: never; see
         :meth:`CSRLCore._watch_progress`)

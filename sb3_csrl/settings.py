@@ -164,8 +164,10 @@ class CSRLSettings(TabularSettings):
     :param num_steps: step limit of a simulated task (NUM_STEPS; beyond it the simulation fails)
     :param smdp_refresh: real steps after which cached simulations are redone
     :param max_smdp_states: states one ConstructSMDP expands at most
-    :param max_cache: entries one parent node caches at most (simulated outcomes, applicable
-        tasks, values per state); a cache that grows beyond it is emptied and refilled
+    :param max_cache: entries one parent node caches at most (simulated outcomes, values per
+        state); a cache that grows beyond it is emptied and refilled. The states whose applicable
+        tasks it memoizes are cleared beyond it too, keeping those with values, once that frees
+        half of them (so at most twice as many)
     :param stuck_patience: steps a running task may go without any change to its known
         pairs before its threshold is raised (``None``: never, the paper's fixed m)
     :param exploration: ``"rmax"`` (unknown pairs lead to the fictitious state worth
