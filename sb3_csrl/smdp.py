@@ -323,9 +323,10 @@ class StateIndex:
             a.slots.fill(-1)
             _rehash(a.digits, len(keep), a.slots)
             a.count[0] = len(keep)
-            # the kept states keep their masks (ids in order: those below ``masked`` have them)
-            self.applicable[: len(keep)], self.finished[: len(keep)] = self.applicable[keep], self.finished[keep]
-            self.masked = int(np.searchsorted(keep, self.masked))
+            # the kept states keep their masks (ids in order: the first ``masked`` of them have them)
+            masked = int(np.searchsorted(keep, self.masked))
+            self.applicable[:masked], self.finished[:masked] = self.applicable[keep[:masked]], self.finished[keep[:masked]]
+            self.masked = masked
             self.generation += 1
             if self.kept is not None:
                 self.kept.renumber(keep)
