@@ -10,7 +10,7 @@
 - :class:`CountStore` holds the arrays of many tables of one kind, one row per parent value
   seen by any of them (row 0: the "never seen" sentinel every table shares), and their dense
   parent -> row indexes concatenated. A model's tables share one store, so one compiled call
-  (:func:`sb3_csrl.model.observe_step`) counts a whole step, and simulation reads the counts
+  (:func:`count_step`) counts a whole step, and simulation reads the counts
   where they are, without packing them again.
 
 Each count update is one compiled function (:func:`count_transition`, :func:`count_reward`),
@@ -22,7 +22,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.experimental import structref
 
 DENSE_INDEX_LIMIT = 1 << 22
 """Parent domains up to this size get a dense parent -> row index (4 bytes a value);
@@ -726,3 +727,40 @@ def count_step(
         events[n_events, 2] = flags
         n_events += 1
     return n_events, n_new
+
+
+# -- count_step's arguments, bundled once: a compiled call's cost grows with its arguments ---------
+
+
+@structref.register
+class StepArgumentsType(types.StructRef):
+    """Numba's type of :class:`StepArguments`."""
+
+    def preprocess_fields(self, fields):
+        return tuple((name, types.unliteral(t)) for name, t in fields)
+
+
+class StepArguments(structref.StructRefProxy):
+    """:func:`count_step`'s arguments after the step's own five (the plan, the thresholds and
+    the stores' arrays), held in one compiled object: a call with one such argument costs
+    about a fifth of one with the fifty (numba checks the type of each argument of every
+    call). Built again whenever a store replaces an array or a threshold is raised."""
+
+    def __new__(cls, arguments: tuple[Any, ...]) -> StepArguments:
+        return _new_step_arguments(arguments)
+
+
+structref.define_constructor(StepArguments, StepArgumentsType, ["arguments"])
+structref.define_boxing(StepArgumentsType, StepArguments)
+
+
+@njit(cache=True)
+def _new_step_arguments(arguments):
+    return StepArguments(arguments)
+
+
+@njit(cache=True)
+def count_bundled_step(action, state, next_state, reward, terminated, bundle):
+    """:func:`count_step` with its arguments after the step's own from ``bundle`` (a
+    :class:`StepArguments`): Algorithm 1, lines 25-28, in one compiled call per step."""
+    return count_step(action, state, next_state, reward, terminated, *bundle.arguments)

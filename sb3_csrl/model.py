@@ -34,7 +34,8 @@ from numba import njit
 
 from sb3_csrl import planning
 from sb3_csrl.counts import (  # noqa: F401  (DENSE_INDEX_LIMIT and check_saved: read through this module too)
-    CHANGED, DENSE_INDEX_LIMIT, NEEDS_ROOM, NEEDS_SLOT, RAISED, STRUCTURAL, CountStore, RewardCounts, TransitionCounts, check_saved, count_step,
+    CHANGED, DENSE_INDEX_LIMIT, NEEDS_ROOM, NEEDS_SLOT, RAISED, STRUCTURAL, CountStore, RewardCounts, StepArguments, TransitionCounts,
+    check_saved, count_bundled_step,
 )
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, condition_mask, mixed_radix
@@ -284,14 +285,14 @@ class FactoredModel:
 
     def observe(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool) -> None:
         """Count one real transition (Algorithm 1, lines 25-28): one compiled call a step
-        (:func:`count_step`), else, with parent learning or a table without a dense index,
+        (:func:`~sb3_csrl.counts.count_step`), else, with parent learning or a table without a dense index,
         table by table."""
         if self._step_plan is None:
             self._observe_tables(state, action, reward, next_state, terminated)
             return
         step = (action, np.asarray(state, dtype=np.int64), np.asarray(next_state, dtype=np.int64), float(reward), bool(terminated))
         while True:
-            n, n_new = count_step(*step, *self._step_arguments())
+            n, n_new = count_bundled_step(*step, self._step_arguments())
             if n >= 0:
                 break
             if n == NEEDS_ROOM:  # the step sees more new parent values than the stores have rows
@@ -307,22 +308,23 @@ class FactoredModel:
             for k, parent, flags in self._events[:n].tolist():
                 self._changed(self._plan[action][k].key if k >= 0 else None, action, parent, flags)
 
-    def _step_arguments(self) -> tuple[Any, ...]:
+    def _step_arguments(self) -> StepArguments:
         """:func:`count_step`'s arguments after the step's own: the plan, the raised thresholds
-        and the stores' arrays (bundled again when a store replaced one or a threshold was raised)."""
+        and the stores' arrays, in one compiled bundle (built again when a store replaced one or
+        a threshold was raised)."""
         ts, rs = self.transition_store, self.reward_store
         any_raised = self.max_threshold > self.m
         stamp = (ts.generation, rs.generation, any_raised and tuple(node.m_local for node in self.subscribers))
         if stamp != self._arguments_for:
             raised, r_raised = self._raised_arrays() if any_raised else _NO_RAISED
             plan = self._step_plan
-            self._arguments = (
+            self._arguments = StepArguments((
                 self.m, TransitionCounts.replan_delta, self.learned_termination, any_raised, self._events, self._new_rows,
                 *plan[:7], raised, plan[7], ts.index, ts.used, ts.total, ts.values, ts.counts, ts.probs, ts.known, ts.n_known, ts.width,
                 ts.scratch, *plan[8:12], r_raised, rs.index, rs.used, rs.total, rs.known, rs.n_known, rs.width,
                 rs.reward_sum, rs.reward_scale, rs.done_sum, rs.mean_reward, rs.done_prob, rs.outcomes, rs.outcome_n, rs.outcome_done,
                 rs.outcome_prob, rs.outcome_published,
-            )
+            ))
             self._arguments_for = stamp
         return self._arguments
 
@@ -522,6 +524,19 @@ def _by_table(state: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     return groups
 
 
+def sorted_union(arrays: list[np.ndarray]) -> np.ndarray:
+    """``np.unique(np.concatenate(arrays))`` without its overhead (a plan merges a few short
+    runs of marked states thousands of times): the values ascending, each once."""
+    merged = np.concatenate(arrays)
+    merged.sort()
+    if len(merged) > 1:
+        first = np.empty(len(merged), dtype=bool)
+        first[0] = True
+        np.not_equal(merged[1:], merged[:-1], out=first[1:])
+        merged = merged[first]
+    return merged
+
+
 class NodeModel:
     """The learned model of one node over its features, and its value function.
 
@@ -594,10 +609,10 @@ class NodeModel:
         self.reach = np.where(self.terminal, 1.0, self.reach_unknown)  # E[gamma^T] of reaching the goal
         self._clear_pending()
         # (factor key or "reward", local action) -> (source, states sorted by parent value, those values)
-        self._inverse: dict[tuple[Any, int], tuple[Any, np.ndarray, np.ndarray]] = {}
+        self._inverse: dict[tuple[Any, int], tuple[Any, np.ndarray, np.ndarray, bytes]] = {}
         # id of a parent-value array read as it is -> (it, its sorting): the uses that read one
         # array (every action of a node whose parents are all its features) share one sort
-        self._sorted: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._sorted: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, bytes]] = {}
         self.version = 0  # bumped by every re-plan, so caches of this node's policy can tell
         self._planned_copy: tuple[tuple[int, int], NodeModel] | None = None  # see planned()
         self._reset_links()
@@ -708,11 +723,12 @@ class NodeModel:
         if j is not None:
             self._mark_value(j, ("reward", j), None, self.reward_index[j], parent)
 
-    def _inverse_of(self, use: tuple[Any, int], source: Any, index: np.ndarray) -> tuple[Any, np.ndarray, np.ndarray]:
-        """``(source, order, starts)``: the node states sorted by their parent value (``index``
-        as ``source`` projects it; stable, so ascending within a value) and where each value's
-        run starts, built once per source, so that marking costs the rows marked, not a scan
-        of every state (MiniGrid's nodes have millions)."""
+    def _inverse_of(self, use: tuple[Any, int], source: Any, index: np.ndarray) -> tuple[Any, np.ndarray, np.ndarray, bytes]:
+        """``(source, order, starts, occupied)``: the node states sorted by their parent value
+        (``index`` as ``source`` projects it; stable, so ascending within a value), where each
+        value's run starts, and per value whether any state has it (one byte: what marking
+        reads), built once per source, so that marking costs the rows marked, not a scan of
+        every state (MiniGrid's nodes have millions)."""
         entry = self._inverse.get(use)
         if entry is None or entry[0] is not source:
             if entry is not None:  # another source (parent learning changed the parents): its marks first
@@ -720,31 +736,35 @@ class NodeModel:
             values = index if source is None else source.project(index)
             known = self._sorted.get(id(values))
             if known is not None and known[0] is values:
-                order, starts = known[1], known[2]
+                order, starts, occupied = known[1:]
             else:
                 order = np.argsort(values, kind="stable")
                 starts = np.searchsorted(values[order], np.arange(int(values.max(initial=-1)) + 2))
+                occupied = (np.diff(starts) > 0).astype(np.uint8).tobytes()
                 if values is index:  # a projection is a new array each time: only the index itself is shared
-                    self._sorted[id(index)] = (index, order, starts)
-            entry = self._inverse[use] = (source, order, starts)
+                    self._sorted[id(index)] = (index, order, starts, occupied)
+            entry = self._inverse[use] = (source, order, starts, occupied)
         return entry
 
     def _mark_value(self, j: int, use: tuple[Any, int], source: Any, index: np.ndarray, parent: int) -> None:
         """Mark the states (local action ``j``) whose parent value under ``use`` is ``parent``:
         kept as the pair, resolved into states at the next plan, so that a row changing again
         and again before it costs nothing more."""
-        starts = self._inverse_of(use, source, index)[2]
-        if parent + 1 < len(starts) and starts[parent + 1] > starts[parent]:
+        entry = self._inverse.get(use)
+        if entry is None or entry[0] is not source:
+            entry = self._inverse_of(use, source, index)
+        occupied = entry[3]
+        if parent < len(occupied) and occupied[parent]:
             self.marks += 1
             self._pending_values[j].add((use, parent))
             self._has_dirty = True
 
-    def _resolve_marks(self, use: tuple[Any, int], entry: tuple[Any, np.ndarray, np.ndarray]) -> None:
+    def _resolve_marks(self, use: tuple[Any, int], entry: tuple[Any, np.ndarray, np.ndarray, bytes]) -> None:
         """Turn the pending ``(use, parent value)`` pairs into states while ``entry`` (the sort
         they were marked under) still says which states a value means."""
         j = use[1]
         pairs = [pair for pair in self._pending_values[j] if pair[0] == use]
-        _, order, starts = entry
+        _, order, starts, _ = entry
         for pair in pairs:
             self._pending_values[j].discard(pair)
             self._mark(j, order[starts[pair[1]] : starts[pair[1] + 1]])
@@ -755,16 +775,30 @@ class NodeModel:
             rows = self._pending[j]
             rows.append(states)
             if len(rows) > 64:  # a node not planned for long: keep its marks one array, at most its states
-                self._pending[j] = [np.unique(np.concatenate(rows))]
+                self._pending[j] = [sorted_union(rows)]
             self._has_dirty = True
 
     def _pending_states(self, j: int) -> np.ndarray:
         """The states marked for local action ``j``, ascending, each once."""
         rows = list(self._pending[j])
-        for use, parent in self._pending_values[j]:
-            _, order, starts = self._inverse[use]
-            rows.append(order[starts[parent] : starts[parent + 1]])
-        return rows[0] if len(rows) == 1 else np.unique(np.concatenate(rows)) if rows else np.empty(0, dtype=np.int64)
+        pairs = self._pending_values[j]
+        if len(pairs) <= 8:  # the common case: a few runs, sliced
+            for use, parent in pairs:
+                _, order, starts, _ = self._inverse[use]
+                rows.append(order[starts[parent] : starts[parent + 1]])
+        else:  # per use, the runs of all its marked values gathered at once
+            parents_of: dict[tuple[Any, int], list[int]] = {}
+            for use, parent in pairs:
+                parents_of.setdefault(use, []).append(parent)
+            for use, parents in parents_of.items():
+                _, order, starts, _ = self._inverse[use]
+                values = np.array(parents, dtype=np.int64)
+                first, length = starts[values], starts[values + 1] - starts[values]
+                ends = np.cumsum(length)
+                rows.append(order[np.repeat(first - ends + length, length) + np.arange(ends[-1])])
+            if len(rows) == 1:
+                return np.sort(rows[0])  # one use's runs: disjoint (a state has one parent value), so only sorted
+        return rows[0] if len(rows) == 1 else sorted_union(rows) if rows else np.empty(0, dtype=np.int64)
 
     def _clear_pending(self) -> None:
         self._pending = [[] for _ in self.actions]  # per local action: state arrays to re-assemble
@@ -898,11 +932,14 @@ class NodeModel:
         start = time.perf_counter()
         seeds = []
         for j in range(len(self.actions)):
+            if not (self._pending[j] or self._pending_values[j]):
+                continue  # no marks for this action (most actions of most plans)
             states = self._pending_states(j)
+            self._pending[j], self._pending_values[j] = [], set()
             if len(states):
                 self._assemble(j, states)
                 seeds.append(states)
-        self._clear_pending()
+        self._has_dirty = False
         self._planned_copy = None
         if seeds:
             self._solve(np.concatenate(seeds))

@@ -883,3 +883,33 @@ def test_marks_made_under_one_parent_subset_survive_a_switch_to_another():
     node._mark_value(0, (key, 0), coarse, index, 0)  # the parents changed: value 0 of the new subset
     expected = np.flatnonzero(index == 5).tolist() + np.flatnonzero(index % 2 == 0).tolist()
     assert node.pending_rows()[:, 1].tolist() == sorted(set(expected))
+
+
+@pytest.mark.parametrize("n_marked, one_use", [(1, False), (3, False), (8, False), (9, False), (40, False), (12, True)])
+def test_pending_states_are_the_states_of_the_marked_values_ascending_each_once(n_marked, one_use):
+    """However many parent values are marked (a few are sliced one by one, many gathered per
+    use at once), a plan re-assembles exactly the states that read one of them, ascending and
+    each once, whichever uses (an action's factors and its reward) marked them."""
+    h = Hierarchy(
+        features={"x": 6, "y": 5, "z": 4}, actions=["a", "b"],
+        nodes=[Task("T", ["x", "y", "z"], ["a", "b"], goal={"x": 5})], root=["T"],
+    )
+    node = NodeModel(FactoredModel(h, 1), "T", GAMMA, V_MAX)
+    rng = np.random.default_rng(n_marked)
+    expected: dict[int, set[int]] = {}
+    for _ in range(n_marked):
+        j = 0 if one_use else int(rng.integers(len(node.actions)))
+        if one_use:
+            index, use, source = node.reward_index[0], ("reward", 0), None
+        elif rng.random() < 0.5:
+            key, index = node.parent_index[j][int(rng.integers(len(node.parent_index[j])))]
+            use, source = (key, j), node.model.sources[key]
+        else:
+            index, use, source = node.reward_index[j], ("reward", j), None
+        parent = int(rng.choice(index))
+        node._mark_value(j, use, source, index, parent)  # (marked in no particular order)
+        expected.setdefault(j, set()).update(np.flatnonzero(index == parent).tolist())
+    for j in range(len(node.actions)):
+        states = node._pending_states(j)
+        assert states.dtype == np.int64
+        assert states.tolist() == sorted(expected.get(j, ())), j
