@@ -598,7 +598,7 @@ class NodeModel:
         self.slack, self.reach_slack = planning.goal_slacks(tol, gamma) if self.goal_directed else (planning.TIE, planning.TIE_REACH)
         self.reach_unknown = float(reach_unknown)
         self._tables_for = -1  # the model's sources_version the kernel's table arrays were read for
-        self._work: tuple[np.ndarray, np.ndarray] | None = None  # propagate's buffers (see _solve)
+        self._kernel_of: tuple[Any, ...] | None = None  # the arrays the compiled kernel holds, and it (see _kernel)
         del digits
         S, A = self.n_states, len(self.actions)
         self.nxt = np.zeros((S, A, 1), dtype=np.int32)  # state indices: below MAX_NODE_STATES
@@ -860,7 +860,7 @@ class NodeModel:
                     break
                 self._widen(-changes)
             self.known_changes += changes
-        planning.relink(self.task_model(), self.links, states, j)
+        planning.kernel_relink(self._kernel(), states, j)
 
     def _assemble_arrays(self, j: int, states: np.ndarray) -> None:
         """:meth:`_assemble` in numpy, for any source of counts (a parent subset's too)."""
@@ -911,8 +911,9 @@ class NodeModel:
         self.nxt = np.pad(self.nxt, ((0, 0), (0, 0), (0, pad)))
         self.prob = np.pad(self.prob, ((0, 0), (0, 0), (0, pad)))
         self._reset_links()
+        kernel = self._kernel()
         for j in range(len(self.actions)):
-            planning.relink(self.task_model(), self.links, np.arange(self.n_states), j)
+            planning.kernel_relink(kernel, np.arange(self.n_states), j)
 
     def task_model(self) -> planning.TaskModel:
         """This node's arrays as the planning and simulation kernels read them."""
@@ -920,6 +921,20 @@ class NodeModel:
             self.nxt, self.prob, self.reward, self.known, self.terminal, self.gamma, self.v_max,
             self.goal_directed, self.slack, self.reach_slack, self.reach_unknown,
         )
+
+    def _kernel(self) -> planning.NodeKernel:
+        """The node's arrays as one compiled object (:class:`~sb3_csrl.planning.NodeKernel`),
+        built again whenever one of them was replaced (the model widened, a planned view's
+        copies). Its value iteration buffers are kept: a node re-plans thousands of times."""
+        k = self._kernel_of
+        if (
+            k is None or k[0] is not self.nxt or k[1] is not self.prob or k[2] is not self.reward or k[3] is not self.known
+            or k[4] is not self.values or k[5] is not self.reach or k[6] is not self.links
+        ):
+            work = (np.empty(self.n_states, dtype=np.int64), np.zeros(self.n_states, dtype=np.bool_)) if k is None else k[7]
+            kernel = planning.NodeKernel(self.task_model(), self.links, self.values, self.reach, *work)
+            k = self._kernel_of = (self.nxt, self.prob, self.reward, self.known, self.values, self.reach, self.links, work, kernel)
+        return k[8]
 
     def _reset_links(self) -> None:
         """Empty predecessor lists (one linked list of incoming edges per state)."""
@@ -969,21 +984,14 @@ class NodeModel:
         self.rebuild()
 
     def _solve(self, seeds: np.ndarray) -> None:
-        if self._work is None:  # value iteration's queue, kept: a node re-plans thousands of times
-            self._work = (np.empty(self.n_states, dtype=np.int64), np.zeros(self.n_states, dtype=np.bool_))
-        self.backups += planning.propagate_in(
-            self.task_model(), self.links, self.values, self.reach, seeds, self.tol, np.int64(1) << 60, *self._work,
-        )
+        self.backups += planning.kernel_propagate(self._kernel(), seeds, self.tol, np.int64(1) << 60)
 
     def act(self, state: Sequence[int]) -> int:
         """Greedy primitive action of this node at a full feature vector, planning first
         (Algorithm 1, lines 22-24: the learner's path)."""
         if self._has_dirty:
             self.plan()
-        j = planning.greedy_action_of(
-            self.nxt, self.prob, self.reward, self.known, self.terminal, self.gamma, self.v_max, self.goal_directed, self.slack,
-            self.reach_slack, self.reach_unknown, self.values, self.reach, self.state_index(state),
-        )
+        j = planning.kernel_greedy_action(self._kernel(), self.state_index(state))
         return int(self.actions[j])
 
     def planned(self) -> NodeModel:

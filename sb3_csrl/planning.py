@@ -41,7 +41,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.experimental import structref
 
 
 TIE = 1e-7
@@ -254,6 +255,51 @@ def propagate_in(model, links, values, reach, seeds, tol, max_backups, queue, qu
     return backups
 
 
+@structref.register
+class NodeKernelType(types.StructRef):
+    """Numba's type of :class:`NodeKernel`."""
+
+    def preprocess_fields(self, fields):
+        return tuple((name, types.unliteral(t)) for name, t in fields)
+
+
+class NodeKernel(structref.StructRefProxy):
+    """A node's model, predecessor lists, values and work buffers held in one compiled object
+    for the learner's calls (:func:`kernel_greedy_action` every step, :func:`kernel_relink` and
+    :func:`kernel_propagate` every re-plan): numba checks the type of every argument of a call
+    from Python, and one such object costs a fraction of the twenty arrays inside it."""
+
+    def __new__(cls, model: TaskModel, links: Predecessors, values: np.ndarray, reach: np.ndarray, queue: np.ndarray, queued: np.ndarray) -> NodeKernel:
+        return _new_node_kernel(model, links, values, reach, queue, queued)
+
+
+structref.define_constructor(NodeKernel, NodeKernelType, ["model", "links", "values", "reach", "queue", "queued"])
+structref.define_boxing(NodeKernelType, NodeKernel)
+
+
+@njit(cache=True)
+def _new_node_kernel(model, links, values, reach, queue, queued):  # pragma: no cover - compiled
+    return NodeKernel(model, links, values, reach, queue, queued)
+
+
+@njit(cache=True)
+def kernel_greedy_action(kernel, s):  # pragma: no cover - compiled
+    """:func:`greedy_action` at node state ``s`` (Algorithm 1, line 24)."""
+    return greedy_action(kernel.model, kernel.values, kernel.reach, s)
+
+
+@njit(cache=True)
+def kernel_relink(kernel, states, a):  # pragma: no cover - compiled
+    """:func:`relink` of the rows ``(states, a)``."""
+    relink(kernel.model, kernel.links, states, a)
+
+
+@njit(cache=True)
+def kernel_propagate(kernel, seeds, tol, max_backups):  # pragma: no cover - compiled
+    """:func:`propagate_in` from ``seeds`` in the kernel's own buffers (Algorithm 1, line 23)."""
+    return propagate_in(kernel.model, kernel.links, kernel.values, kernel.reach, seeds, tol, max_backups, kernel.queue, kernel.queued)
+
+
 def greedy_choice(q: np.ndarray, reach_q: np.ndarray, model: TaskModel) -> np.ndarray:
     """Vectorized :func:`greedy_action` over Q values ``q`` [N, A] and their reach values
     ``reach_q`` [N, A] (the query path): the column of the action each row takes."""
@@ -264,11 +310,3 @@ def greedy_choice(q: np.ndarray, reach_q: np.ndarray, model: TaskModel) -> np.nd
     reach_q = np.where(eligible, reach_q, -1.0)
     best_reach = reach_q.max(axis=1, keepdims=True)
     return np.argmax(eligible & (reach_q >= best_reach - model.reach_slack), axis=1)
-
-
-@njit(cache=True)
-def greedy_action_of(nxt, prob, reward, known, terminal, gamma, v_max, goal_directed, slack, reach_slack, reach_unknown, values, reach, s):  # pragma: no cover - compiled
-    """:func:`greedy_action` with the node's arrays passed one by one: the learner's per-step
-    call (a bundle costs more to pass in from Python than its arrays do)."""
-    model = TaskModel(nxt, prob, reward, known, terminal, gamma, v_max, goal_directed, slack, reach_slack, reach_unknown)
-    return greedy_action(model, values, reach, s)
