@@ -477,13 +477,13 @@ class TabularModelBased(BaseAlgorithm):
             raise self._step_failed(str(e)) from None
         return rows[0].tolist()
 
-    def _observed_reward(self, reward: Any) -> float:
-        """A reward, checked: not finite is an error; above ``r_max`` a warning (once), since
-        R-MAX's optimism then no longer bounds the values."""
+    def _observed_reward(self, reward: Any, r_max: float | None) -> float:
+        """A reward, checked: not finite is an error; above ``r_max`` (:meth:`_optimistic_r_max`,
+        read once per ``learn``) a warning (once), since R-MAX's optimism then no longer bounds
+        the values."""
         value = float(reward)
         if not math.isfinite(value):
             raise self._step_failed(f"the environment returned reward {value}, which is not finite")
-        r_max = self._optimistic_r_max()
         if r_max is not None and value > r_max + 1e-9 * max(1.0, abs(r_max)) and not self._warned_r_max:
             self._warned_r_max = True
             warnings.warn(
@@ -535,6 +535,7 @@ class TabularModelBased(BaseAlgorithm):
         what = [self._what("the observation", i, n_envs) for i in envs]  # how an error names each env's observations
         what_next = [self._what("the next observation", i, n_envs) for i in envs]
         cardinalities = tuple(core.hierarchy.features.values())  # what _observed checks each observation against
+        r_max = self._optimistic_r_max()  # what _observed_reward warns above (a setting: fixed)
         obs = self._last_obs
         checked_next: list[Any] = [None] * n_envs  # the last step's next states, where no episode ended
         last_dump = self._episode_num
@@ -551,7 +552,7 @@ class TabularModelBased(BaseAlgorithm):
                     next_states = [
                         self._observed(infos[i]["terminal_observation"] if dones[i] else new_obs[i], what_next[i], cardinalities) for i in envs
                     ]
-                    checked = [self._observed_reward(rewards[i]) for i in envs]
+                    checked = [self._observed_reward(rewards[i], r_max) for i in envs]
                 except ObservationError as e:
                     self._abandon_step(before)
                     raise self._step_failed(str(e)) from None

@@ -70,6 +70,9 @@ class Execution:
     watch_changes: int = 0
     touched: bool = False  # this env's transitions changed rows of its leaf task since the last watch
     steps: int = 0  # this env's transitions, the stuck watch's clock
+    # (state, task): the task's goal was found not to hold in the state (the last observe's next
+    # state, which the next act starts from: its check is not made twice)
+    goal_checked: tuple[Sequence[int], str] | None = None
 
     def clear(self) -> None:
         """Forget the running tasks (a new episode starts elsewhere); the watch's clock goes on."""
@@ -205,8 +208,10 @@ class CSRLCore:
     def _start_tasks(self, state: Sequence[int], ex: Execution) -> str:
         """End the tasks whose goal holds and select new ones down to a leaf task (Algorithm 1,
         lines 18-21): the leaf task that acts in ``state``."""
-        while ex.stack and self._goal_holds(ex.stack[-1], state):
-            self._end_task(ex, state)  # the task reached its goal: its parent selects again
+        checked = ex.goal_checked
+        if not (checked is not None and ex.stack and checked[1] == ex.stack[-1] and checked[0] == state):
+            while ex.stack and self._goal_holds(ex.stack[-1], state):
+                self._end_task(ex, state)  # the task reached its goal: its parent selects again
         while not ex.stack or ex.stack[-1] not in self.nodes:
             parent = ex.stack[-1] if ex.stack else "root"
             child = self._select(parent, state)
@@ -235,7 +240,7 @@ class CSRLCore:
         """What :meth:`act_all` may change besides the running tasks: the generator's state
         (only where acting draws: epsilon-greedy exploration, random task selection) and every
         env's stuck watch. :meth:`restore_acting_state` puts them back after a failed step."""
-        watches = tuple((ex.watch_leaf, ex.watch_step, ex.watch_changes, ex.touched) for ex in self.executions)
+        watches = [(ex.watch_leaf, ex.watch_step, ex.watch_changes, ex.touched) for ex in self.executions]
         return (self.rng.bit_generator.state if self.draws else None, watches)
 
     def restore_acting_state(self, saved: tuple[Any, ...]) -> None:
@@ -329,6 +334,7 @@ class CSRLCore:
             # (not on the next act: a step that then fails must leave the executions as they were)
             while ex.stack and self._goal_holds(ex.stack[-1], next_state):
                 self._end_task(ex, next_state)
+            ex.goal_checked = (next_state, ex.stack[-1]) if ex.stack else None
 
     # -- the query path (predict): reads the learner, changes nothing it keeps ------------------
 
