@@ -441,10 +441,11 @@ class _Rows:
                 raise ValueError(f"{name} has {len(state[name])} rows for {len(keys)} parent values")
         check_saved("total", state["total"], 0, integer=True)
 
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        """Restore :meth:`state_dict`'s counts (checked first); the table's earlier rows are
-        forgotten (their store rows stay allocated, unused)."""
-        self.check_state(state)
+    def load_state_dict(self, state: dict[str, np.ndarray], checked: bool = False) -> None:
+        """Restore :meth:`state_dict`'s counts (checked first, unless the caller ``checked``
+        them); the table's earlier rows are forgotten (their store rows stay allocated, unused)."""
+        if not checked:
+            self.check_state(state)
         for row in self._rows:
             for name in (*self.store.row_fields, *self.store.slot_fields):
                 getattr(self.store, name)[row] = 0

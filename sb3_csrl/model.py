@@ -480,8 +480,10 @@ class FactoredModel:
         lows = [low for low in (table.lowest_mean() for table in self.rewards) if low is not None]
         return min([0.0, *lows]) / (1.0 - gamma)
 
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        """Restore the counts of :meth:`state_dict`; every node must then be rebuilt."""
+    def load_state_dict(self, state: dict[str, np.ndarray], trusted: bool = False) -> None:
+        """Restore the counts of :meth:`state_dict`, every table checked before any is restored
+        (``trusted``: not checked, the state dict of a live model, as a deployment copy's);
+        every node must then be rebuilt."""
         saved_learning = any(n.startswith("parents.") for n in state)
         if saved_learning and not self.parents:
             raise ValueError("the saved counts were learned with parent_learning: load them with parent_learning on")
@@ -492,13 +494,13 @@ class FactoredModel:
         tables = [(f"transition.{k}.{a}.", table) for (k, a), table in self.transitions.items()]
         tables += [(f"reward.{a}.", table) for a, table in enumerate(self.rewards)]
         groups = _by_table(state)
-        for prefix, table in tables:  # every table checked before any is restored
+        for prefix, table in tables if not trusted else ():  # every table checked before any is restored
             try:
                 table.check_state(groups.get(prefix, {}))
             except (ValueError, KeyError) as e:
                 raise ValueError(f"model.{prefix}{str(e).strip(chr(39))}") from None
         for prefix, table in tables:
-            table.load_state_dict(groups.get(prefix, {}))
+            table.load_state_dict(groups.get(prefix, {}), checked=True)
         for (k, a), learner in self.parents.items():
             learner.load_state_dict(groups.get(f"parents.{k}.{a}.", {}))
         self.sources = {key: self._source(key) for key in self.transitions}
