@@ -108,3 +108,38 @@ def test_published_distribution_moves_only_past_replan_delta(seed, m):
         row = table.row_of[0]
         got = table.probs[row, : len(order)].tolist()
         assert got == (published + [0.0] * (len(order) - len(published)) if published is not None else [0.0] * len(order))
+
+
+@settings(max_examples=20, deadline=None)
+@given(hierarchies(), st.integers(0, 2**16), st.integers(1, 2))
+def test_kept_compiled_bundles_plan_as_fresh_ones(hierarchy, seed, m):
+    """The compiled bundles a model and its nodes keep between steps (the stores' arrays for
+    counting, a node's arrays for planning) are rebuilt whenever an array is replaced: a store
+    growing, a stochastic factor widening a node, a planned view's copies. Planning with them
+    kept gives every value, reach and row exactly as building them afresh at every call."""
+
+    class FreshModel(FactoredModel):
+        def _step_arguments(self):
+            self._arguments_for = ()
+            return super()._step_arguments()
+
+    class FreshNode(NodeModel):
+        def _kernel(self):
+            self._kernel_of = None
+            return super()._kernel()
+
+    mdp = FactoredMDP.random(hierarchy, seed, True)
+    kept, fresh = FactoredModel(hierarchy, m), FreshModel(hierarchy, m)
+    nodes = [NodeModel(kept, "root", gamma=0.9, v_max=10.0), FreshNode(fresh, "root", gamma=0.9, v_max=10.0)]
+    rng = np.random.default_rng(seed)
+    for _ in range(6):
+        _feed(kept, mdp, seed, 60)
+        _feed(fresh, mdp, seed, 60)
+        seed += 1
+        state = [int(rng.integers(n)) for n in hierarchy.nvec]
+        views = [node.planned() for node in nodes]  # a query's copies first: the learner's arrays stay as they were
+        assert views[0].values.tolist() == views[1].values.tolist()
+        assert [node.act(state) for node in nodes] == [nodes[0].act(state)] * 2
+        for name in ("nxt", "prob", "reward", "known", "values", "reach"):
+            np.testing.assert_array_equal(getattr(nodes[0], name), getattr(nodes[1], name), err_msg=name)
+    assert nodes[0].nxt.shape[2] > 1, "the stochastic factors widened the node (its arrays were replaced)"
