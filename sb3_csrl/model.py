@@ -610,7 +610,8 @@ class NodeModel:
         self.values = np.where(self.terminal, self.goal_value, v_max)
         self.reach = np.where(self.terminal, 1.0, self.reach_unknown)  # E[gamma^T] of reaching the goal
         self._clear_pending()
-        # (factor key or "reward", local action) -> (source, states sorted by parent value, those values)
+        # (factor key or "reward", local action) -> (source, states sorted by parent value, where each
+        # value's run starts, which values occur: see _inverse_of)
         self._inverse: dict[tuple[Any, int], tuple[Any, np.ndarray, np.ndarray, bytes]] = {}
         # id of a parent-value array read as it is -> (it, its sorting): the uses that read one
         # array (every action of a node whose parents are all its features) share one sort

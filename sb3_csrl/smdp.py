@@ -304,6 +304,7 @@ class StateIndex:
         self.masked = 0  # ids below this have their masks
         self.generation = 0
         self.active = 0  # constructions under way (the index is never cleared during one)
+        self._positions = np.full(0, -1, dtype=np.int64)  # construct_indexed's id -> position map, -1 between constructions
 
     def __len__(self) -> int:
         return int(self.arrays.count[0])
@@ -330,6 +331,26 @@ class StateIndex:
             self.generation += 1
             if self.kept is not None:
                 self.kept.renumber(keep)
+
+    def positions(self) -> np.ndarray:
+        """A map from every id to -1 for :func:`construct_indexed` to write the SMDP's positions
+        into, kept between constructions (it resets only the ids it met): allocating one over
+        the whole index at each construction cost more than many constructions did (the
+        query of a MiniGrid layout's 300,000 states constructs an SMDP for each). A nested
+        construction on the same index gets a map of its own."""
+        n = len(self.arrays.digits)
+        if self.active > 1 or len(self._positions) < n:
+            pos = np.full(n, -1, dtype=np.int64)
+            if self.active <= 1:
+                self._positions = pos
+            return pos
+        return self._positions
+
+    def keep_positions(self, pos: np.ndarray, met: np.ndarray) -> None:
+        """Take back the map of :meth:`positions` (perhaps grown) with the ids ``met`` reset to -1."""
+        pos[met] = -1
+        if self.active <= 1 and len(pos) >= len(self._positions):
+            self._positions = pos
 
     def room(self, extra: int) -> StateArrays:
         """The arrays, grown (and rehashed) to take ``extra`` more states."""
@@ -730,13 +751,14 @@ def construct_indexed(
     table), as :func:`construct_smdp` reads every state."""
     index.active += 1
     table.active += 1
+    out = None
     try:
         rows = table.sync(index)
         child = children._replace(projected=np.array([outcomes.projected(i) for i in range(len(children.projected))], dtype=bool))
         sid = index.intern(start)
         n = 1024
         out = SMDPArrays(
-            np.zeros(n, dtype=np.int64), np.full(len(index.arrays.digits), -1, dtype=np.int64), np.zeros(n, dtype=np.int64),
+            np.zeros(n, dtype=np.int64), index.positions(), np.zeros(n, dtype=np.int64),
             np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool), np.zeros(n), np.zeros(n, dtype=np.int64),
             np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(4, dtype=np.int64),
         )
@@ -776,6 +798,8 @@ def construct_indexed(
                     out.sizes[3] += 1
                     q += 1
     finally:
+        if out is not None:
+            index.keep_positions(out.pos, out.order[: out.sizes[0]])
         index.active -= 1
         table.active -= 1
     n_states, n_rows, n_edges, n_frontier = out.sizes.tolist()

@@ -109,6 +109,7 @@ def test_the_kernel_builds_the_reference_smdp_and_simulates_the_same(seed):
         same(ref, new)
         assert new_sims == ref_sims
         assert [index.state(k) for k in new.ids.tolist()] == new.states
+        assert (index.positions() == -1).all()  # the kept position map, reset for the next construction
         drop = rng.integers(3)  # the store drops outcomes, the table their rows
         if drop == 1:
             for store in (ref_store, new_store):
