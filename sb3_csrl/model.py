@@ -308,6 +308,14 @@ class FactoredModel:
             for k, parent, flags in self._events[:n].tolist():
                 self._changed(self._plan[action][k].key if k >= 0 else None, action, parent, flags)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """A copy or a pickle leaves the compiled bundle out (numba's objects neither pickle nor
+        copy); the copy bundles its arrays again at its first step."""
+        state = self.__dict__.copy()
+        state.pop("_arguments", None)
+        state["_arguments_for"] = ()
+        return state
+
     def _step_arguments(self) -> StepArguments:
         """:func:`count_step`'s arguments after the step's own: the plan, the raised thresholds
         and the stores' arrays, in one compiled bundle (built again when a store replaced one or
@@ -600,6 +608,7 @@ class NodeModel:
         self.slack, self.reach_slack = planning.goal_slacks(tol, gamma) if self.goal_directed else (planning.TIE, planning.TIE_REACH)
         self.reach_unknown = float(reach_unknown)
         self._tables_for = -1  # the model's sources_version the kernel's table arrays were read for
+        self._work: tuple[np.ndarray, np.ndarray] | None = None  # value iteration's buffers, kept (see _kernel)
         self._kernel_of: tuple[Any, ...] | None = None  # the arrays the compiled kernel holds, and it (see _kernel)
         del digits
         S, A = self.n_states, len(self.actions)
@@ -934,10 +943,18 @@ class NodeModel:
             k is None or k[0] is not self.nxt or k[1] is not self.prob or k[2] is not self.reward or k[3] is not self.known
             or k[4] is not self.values or k[5] is not self.reach or k[6] is not self.links
         ):
-            work = (np.empty(self.n_states, dtype=np.int64), np.zeros(self.n_states, dtype=np.bool_)) if k is None else k[7]
-            kernel = planning.NodeKernel(self.task_model(), self.links, self.values, self.reach, *work)
-            k = self._kernel_of = (self.nxt, self.prob, self.reward, self.known, self.values, self.reach, self.links, work, kernel)
-        return k[8]
+            if self._work is None:
+                self._work = (np.empty(self.n_states, dtype=np.int64), np.zeros(self.n_states, dtype=np.bool_))
+            kernel = planning.NodeKernel(self.task_model(), self.links, self.values, self.reach, *self._work)
+            k = self._kernel_of = (self.nxt, self.prob, self.reward, self.known, self.values, self.reach, self.links, kernel)
+        return k[7]
+
+    def __getstate__(self) -> dict[str, Any]:
+        """A copy or a pickle leaves the compiled kernel out (numba's objects neither pickle nor
+        copy); the copy builds its own at its first plan."""
+        state = self.__dict__.copy()
+        state["_kernel_of"] = None
+        return state
 
     def _reset_links(self) -> None:
         """Empty predecessor lists (one linked list of incoming edges per state)."""

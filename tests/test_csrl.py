@@ -176,3 +176,21 @@ def test_one_feature_discrete_observation_learns():
         model = CSRL(env, seed=0).learn(2_000)
         assert model.predict(env.reset(seed=0)[0], deterministic=True)[0] in range(4)
         assert model.num_timesteps == 2_000
+
+
+@pytest.mark.parametrize("copier", ["deepcopy", "pickle"])
+def test_a_learning_model_copies_and_the_copy_learns_as_the_original(copier):
+    """``copy.deepcopy`` and pickle of a model in the middle of learning work (the compiled
+    bundles the learner keeps are left out and rebuilt), and the copy goes on learning exactly
+    as the original does: the same counts, values and running tasks."""
+    import copy
+    import pickle
+
+    model = CSRL("CSRL/PickupPlace-v0", seed=3).learn(1500)
+    twin = copy.deepcopy(model) if copier == "deepcopy" else pickle.loads(pickle.dumps(model))
+    for m in (model, twin):
+        m.learn(1500, reset_num_timesteps=False)
+    a, b = model.core.state_dict(), twin.core.state_dict()
+    assert a.keys() == b.keys()
+    for name in a:
+        np.testing.assert_array_equal(a[name].numpy(), b[name].numpy(), err_msg=name)
