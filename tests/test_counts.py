@@ -110,13 +110,10 @@ def test_published_distribution_moves_only_past_replan_delta(seed, m):
         assert got == (published + [0.0] * (len(order) - len(published)) if published is not None else [0.0] * len(order))
 
 
-@settings(max_examples=20, deadline=None)
-@given(hierarchies(), st.integers(0, 2**16), st.integers(1, 2))
-def test_kept_compiled_bundles_plan_as_fresh_ones(hierarchy, seed, m):
-    """The compiled bundles a model and its nodes keep between steps (the stores' arrays for
-    counting, a node's arrays for planning) are rebuilt whenever an array is replaced: a store
-    growing, a stochastic factor widening a node, a planned view's copies. Planning with them
-    kept gives every value, reach and row exactly as building them afresh at every call."""
+def _plan_kept_and_fresh(hierarchy, seed: int, m: int) -> list[NodeModel]:
+    """Two models fed the same random stochastic transitions, one keeping its compiled bundles
+    between calls, one building them afresh at every call; their root nodes planned and
+    queried alike after every batch, and compared (see the tests below)."""
 
     class FreshModel(FactoredModel):
         def _step_arguments(self):
@@ -132,9 +129,9 @@ def test_kept_compiled_bundles_plan_as_fresh_ones(hierarchy, seed, m):
     kept, fresh = FactoredModel(hierarchy, m), FreshModel(hierarchy, m)
     nodes = [NodeModel(kept, "root", gamma=0.9, v_max=10.0), FreshNode(fresh, "root", gamma=0.9, v_max=10.0)]
     rng = np.random.default_rng(seed)
-    for _ in range(6):
-        _feed(kept, mdp, seed, 60)
-        _feed(fresh, mdp, seed, 60)
+    for steps in (2, 10, 60, 60, 60, 60):  # a few first: the nodes plan before a stochastic factor widens them
+        _feed(kept, mdp, seed, steps)
+        _feed(fresh, mdp, seed, steps)
         seed += 1
         state = [int(rng.integers(n)) for n in hierarchy.nvec]
         views = [node.planned() for node in nodes]  # a query's copies first: the learner's arrays stay as they were
@@ -142,4 +139,26 @@ def test_kept_compiled_bundles_plan_as_fresh_ones(hierarchy, seed, m):
         assert [node.act(state) for node in nodes] == [nodes[0].act(state)] * 2
         for name in ("nxt", "prob", "reward", "known", "values", "reach"):
             np.testing.assert_array_equal(getattr(nodes[0], name), getattr(nodes[1], name), err_msg=name)
-    assert nodes[0].nxt.shape[2] > 1, "the stochastic factors widened the node (its arrays were replaced)"
+    return nodes
+
+
+@settings(max_examples=20, deadline=None)
+@given(hierarchies(), st.integers(0, 2**16), st.integers(1, 2))
+def test_kept_compiled_bundles_plan_as_fresh_ones(hierarchy, seed, m):
+    """The compiled bundles a model and its nodes keep between steps (the stores' arrays for
+    counting, a node's arrays for planning) are rebuilt whenever an array is replaced: a store
+    growing, a stochastic factor widening a node, a planned view's copies. Planning with them
+    kept gives every value, reach and row exactly as building them afresh at every call."""
+    _plan_kept_and_fresh(hierarchy, seed, m)
+
+
+def test_kept_compiled_bundles_plan_as_fresh_ones_across_a_widening():
+    """The same on a node that a stochastic factor widens (its arrays replaced mid-run)."""
+    from sb3_csrl.hierarchy import Hierarchy, Task
+
+    hierarchy = Hierarchy(
+        features={"f0": 3, "f1": 3}, actions=["a0", "a1"],
+        nodes=[Task("T", ["f0", "f1"], ["a0", "a1"], goal={"f0": 2})], root=["T"],
+    )
+    nodes = _plan_kept_and_fresh(hierarchy, 0, 1)
+    assert nodes[0].nxt.shape[2] > 1, "the stochastic factors widened the node"
