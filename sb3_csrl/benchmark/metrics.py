@@ -3,6 +3,8 @@
 - :func:`is_optimal`: the greedy policy earns the optimal return from every start state of an
   :class:`~csrl_envs.exact.ExactModel` (pickup and place), for the exploring policy
   (``predict(deterministic=False)``, R-MAX's) or the deployment one (``deterministic=True``);
+  :func:`short_starts` the starts from which it falls short, asking ``predict`` only where
+  the rollouts go (the benchmark's check: the same verdict as the policy's whole table);
 - :func:`greedy_gaps`: optimal minus achieved return from given starts of a multi-object pickup
   and place, the learner acting greedily with its task stack; :func:`policy_gaps` the same for
   ``predict``'s policy, rolled out on the exact dynamics without touching the learner;
@@ -37,29 +39,60 @@ def greedy_table(model, exact: ExactModel, deterministic: bool = False) -> np.nd
 
 def is_optimal(model, exact: ExactModel, optimal: np.ndarray, horizon: int = 1000, atol: float = 1e-9, deterministic: bool = False) -> bool:
     """True if following the greedy policy (the exploring one, or with ``deterministic`` the
-    deployment one) earns the optimal return from every start state.
+    deployment one) earns the optimal return from every start state (see :func:`short_starts`)."""
+    return short_starts(model, exact, optimal, horizon, atol, deterministic) is None
 
-    All starts are rolled out at once on the exact model; the check stops at the first
-    start whose return so far plus the optimal value of where it stands falls short of
-    its optimal value (it can no longer be optimal).
+
+def short_starts(
+    model, exact: ExactModel, optimal: np.ndarray, horizon: int = 1000, atol: float = 1e-9, deterministic: bool = False,
+    first: np.ndarray | None = None,
+) -> np.ndarray | None:
+    """The start states (positions in ``exact.initial_states``) from which the greedy policy falls
+    short of the optimal return, as found by the first batch of starts that has any, or ``None``
+    where it is optimal from every start.
+
+    The starts ``first`` (those that fell short at the last check, say) are rolled out first, then
+    the others, all of a batch at once on the exact model; a batch stops at the first step where
+    a start's return so far plus the optimal value of where it stands falls short of its optimal
+    value (it can no longer be optimal). ``predict`` is asked only for the states the rollouts
+    reach, each once: the answer is that of a whole table of the policy (:func:`greedy_table`),
+    since ``predict`` answers every state on its own, at a fraction of the cost where the
+    policy falls short early or keeps to few states.
     """
-    table = greedy_table(model, exact, deterministic)
-    target = optimal[exact.initial_states]
-    states = exact.initial_states.copy()
+    table = np.full(exact.n_states, -1, dtype=np.int64)  # the policy's action per state, -1: not asked yet
+    batches = [np.arange(len(exact.initial_states))]
+    if first is not None and len(first):
+        rest = np.ones(len(exact.initial_states), dtype=bool)
+        rest[first] = False
+        batches = [np.asarray(first, dtype=np.int64), np.flatnonzero(rest)]
+    for starts in batches:
+        short = _rollout_short(model, exact, optimal, starts, table, horizon, atol, deterministic)
+        if short is not None:
+            return short
+    return None
+
+
+def _rollout_short(model, exact, optimal, starts, table, horizon, atol, deterministic) -> np.ndarray | None:
+    """:func:`short_starts` for one batch of starts, filling ``table`` as ``predict`` is asked."""
+    target = optimal[exact.initial_states[starts]]
+    states = exact.initial_states[starts]
     returns = np.zeros(len(states))
     for _ in range(horizon):
+        if not len(states):
+            return None
+        new = np.unique(states[table[states] < 0])
+        if new.size:
+            table[new] = model.predict(exact.features(new), deterministic=deterministic)[0]
         actions = table[states]
         returns += exact.reward[states, actions]
         ended = exact.terminated[states, actions]
         states = exact.next_state[states, actions]
-        bound = returns + np.where(ended, 0.0, optimal[states])
-        if np.any(bound < target - atol):
-            return False
+        short = returns + np.where(ended, 0.0, optimal[states]) < target - atol
+        if short.any():
+            return starts[short]
         keep = ~ended
-        if not keep.any():
-            return True
-        states, returns, target = states[keep], returns[keep], target[keep]
-    return False
+        states, returns, target, starts = states[keep], returns[keep], target[keep], starts[keep]
+    return starts if len(starts) else None
 
 
 class OptimalityCallback(BaseCallback):
@@ -83,6 +116,7 @@ class OptimalityCallback(BaseCallback):
         self.steps_to_optimal_deployed: int | None = None
         self.compared: dict[int, dict[str, float]] = {}  # step -> the two policies' exact returns (see compare)
         self.check_time = 0.0
+        self._short: dict[bool, np.ndarray | None] = {False: None, True: None}  # per policy: starts short at the last check
 
     def compare(self) -> dict[str, float]:
         """The exploring and the deployment policy now: exact mean return over every start, and
@@ -94,6 +128,12 @@ class OptimalityCallback(BaseCallback):
             "deployed_at_least": float(np.mean(deploy >= explore - 1e-9)), "starts": float(len(deploy)),
         }
 
+    def _optimal(self, deterministic: bool) -> bool:
+        """:func:`is_optimal` of one policy, trying first the starts from which it fell short at its last check."""
+        short = short_starts(self.model, self.exact, self.optimal, deterministic=deterministic, first=self._short[deterministic])
+        self._short[deterministic] = short
+        return short is None
+
     def _on_step(self) -> bool:
         for at in self.compare_at:
             if self.num_timesteps - self.model.n_envs < at <= self.num_timesteps:
@@ -104,9 +144,9 @@ class OptimalityCallback(BaseCallback):
         wanted = (self.steps_to_optimal, self.steps_to_optimal_deployed) if self.deployed else (self.steps_to_optimal,)
         if crossed(self, every) and None in wanted:
             start = time.perf_counter()
-            if self.steps_to_optimal is None and is_optimal(self.model, self.exact, self.optimal):
+            if self.steps_to_optimal is None and self._optimal(deterministic=False):
                 self.steps_to_optimal = self.num_timesteps
-            if self.deployed and self.steps_to_optimal_deployed is None and is_optimal(self.model, self.exact, self.optimal, deterministic=True):
+            if self.deployed and self.steps_to_optimal_deployed is None and self._optimal(deterministic=True):
                 self.steps_to_optimal_deployed = self.num_timesteps
             self.check_time += time.perf_counter() - start
         return True
