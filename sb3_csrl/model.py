@@ -179,6 +179,10 @@ class FactoredModel:
     (:mod:`sb3_csrl.parents`); :attr:`sources` says which counts planning reads per factor.
     """
 
+    #: Calls of the count kernel for one step at most: it asks for room (rows, a transition
+    #: slot, a reward slot) a few times at most, as each answer grows a store once.
+    MAX_STEP_ATTEMPTS = 8
+
     def __init__(self, hierarchy: Hierarchy, m: int, parent_learning: ParentLearning | None = None) -> None:
         self.hierarchy = hierarchy
         self.m = m
@@ -291,7 +295,7 @@ class FactoredModel:
             self._observe_tables(state, action, reward, next_state, terminated)
             return
         step = (action, np.asarray(state, dtype=np.int64), np.asarray(next_state, dtype=np.int64), float(reward), bool(terminated))
-        while True:
+        for _ in range(self.MAX_STEP_ATTEMPTS):
             n, n_new = count_bundled_step(*step, self._step_arguments())
             if n >= 0:
                 break
@@ -301,6 +305,11 @@ class FactoredModel:
             else:  # a row saw one more value (outcome) than its slots
                 store = self.transition_store if n == NEEDS_SLOT else self.reward_store
                 store.widen(store.slots + 1)
+        else:  # each answer above grows a store once: more means the kernel does not see the stores grow
+            raise RuntimeError(
+                f"internal error: counting action {action} still found no room in the count stores after "
+                f"{self.MAX_STEP_ATTEMPTS} attempts (last answer {n}); nothing of the step was counted"
+            )
         if n_new:
             for k, parent, row in self._new_rows[:n_new].tolist():
                 (self.transitions[self._plan[action][k].key] if k >= 0 else self.rewards[action]).record_row(parent, row)

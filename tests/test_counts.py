@@ -162,3 +162,29 @@ def test_kept_compiled_bundles_plan_as_fresh_ones_across_a_widening():
     )
     nodes = _plan_kept_and_fresh(hierarchy, 0, 1)
     assert nodes[0].nxt.shape[2] > 1, "the stochastic factors widened the node"
+
+
+def test_a_count_kernel_that_never_sees_the_stores_grow_fails_loudly_and_counts_nothing():
+    """A bundle that is never rebuilt (the bug its generation stamp prevents) asks for room
+    for good: observe raises after a few attempts instead of looping, the step uncounted."""
+    from sb3_csrl.hierarchy import Hierarchy, Task
+
+    class StaleModel(FactoredModel):
+        def _step_arguments(self):
+            if not hasattr(self, "_stale"):
+                self._stale = super()._step_arguments()
+            return self._stale
+
+    hierarchy = Hierarchy(
+        features={"f0": 3, "f1": 3}, actions=["a0", "a1"],
+        nodes=[Task("T", ["f0", "f1"], ["a0", "a1"], goal={"f0": 2})], root=["T"],
+    )
+    mdp = FactoredMDP.random(hierarchy, 0, True)
+    model = StaleModel(hierarchy, 1)
+    with pytest.raises(RuntimeError, match="no room in the count stores after 8 attempts") as failed:
+        for step in range(10_000):
+            before = model.state_dict()
+            _feed(model, mdp, step, 1)
+    after = model.state_dict()
+    assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
+    assert "action" in str(failed.value)
