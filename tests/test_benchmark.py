@@ -401,6 +401,6 @@ def test_speed_command_prints_the_ratio_and_fails_above_max_ratio(capsys):
 
     assert speed.main(["--steps", "400", "--seeds", "1", "--max-ratio", "1000"]) == 0
     out = capsys.readouterr().out
-    assert "median ratio" in out and "floor us/step" in out
+    assert "median ratio" in out and "floor us/step" in out and "loop us/step" in out and "own us/step" in out
     assert speed.main(["--steps", "400", "--seeds", "1", "--max-ratio", "0.001"]) == 1  # no learner is that fast
     assert "above --max-ratio" in capsys.readouterr().out
