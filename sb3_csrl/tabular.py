@@ -31,6 +31,7 @@ from typing import Any, Union
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
+from scipy.linalg.lapack import dgetrf, dgetrs
 from scipy.sparse.linalg import splu
 
 #: A transition matrix: dense numpy (small models) or scipy.sparse (CSR).
@@ -279,6 +280,22 @@ class PolicyValues:
     solve: Callable[[np.ndarray], np.ndarray]
 
 
+def _dense_solver(a: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """``x = solve(b)`` of ``a x = b`` by LAPACK's LU (``dgetrf``, ``dgetrs``): what
+    ``scipy.linalg.lu_factor`` and ``lu_solve`` call, without their per-call wrapping (batches,
+    checks), which cost ten times the solve of the small systems R-MAXQ solves by the thousand.
+    A singular or empty ``a`` goes through scipy's functions, their warning included."""
+    lu, piv, info = dgetrf(a)
+    if info != 0 or a.size == 0:
+        factors = scipy.linalg.lu_factor(a, check_finite=False)
+        return lambda rhs: scipy.linalg.lu_solve(factors, rhs, check_finite=False)
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        return dgetrs(lu, piv, rhs)[0]
+
+    return solve
+
+
 def evaluate_policy(mdp: ChoiceMDP, policy: np.ndarray) -> PolicyValues:
     """Exact values of a deterministic ``policy`` ``int[n]`` (a choice per state) by one LU
     solve of ``(I - P_pi^NN) V = R_pi + P_pi^NF V_F`` (``F``: the fixed columns): dense LAPACK
@@ -288,10 +305,7 @@ def evaluate_policy(mdp: ChoiceMDP, policy: np.ndarray) -> PolicyValues:
     rows = mdp.transition[chosen]
     b = mdp.reward[chosen] + (rows[:, n : n + nf] @ mdp.fixed if nf else 0.0)
     if mdp.is_dense:
-        factors = scipy.linalg.lu_factor(np.eye(n) - rows[:, :n], check_finite=False)
-
-        def solve(rhs: np.ndarray) -> np.ndarray:
-            return scipy.linalg.lu_solve(factors, rhs, check_finite=False)
+        solve = _dense_solver(np.eye(n) - rows[:, :n])
 
     else:
         solve = splu((sp.identity(n, format="csc") - rows[:, :n]).tocsc()).solve

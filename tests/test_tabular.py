@@ -279,3 +279,30 @@ def test_value_iteration_needs_a_way_to_stop():
     with pytest.raises(ValueError):
         tabular.value_iteration(mdp, tol=None, max_sweeps=None)
     assert tabular.value_iteration(mdp, tol=None, max_sweeps=3) == (pytest.approx(np.array([1.75])), 3)
+
+
+# -- the dense solver ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 40])
+def test_the_dense_solver_is_scipys_lu_bit_for_bit(n):
+    """LAPACK called directly gives what scipy's lu_factor and lu_solve give, for one and for
+    several right-hand sides (the values, the exit distributions)."""
+    import scipy.linalg
+
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        a = np.eye(n) - 0.9 * rng.dirichlet(np.ones(n + 1), size=n)[:, :n]
+        factors = scipy.linalg.lu_factor(a, check_finite=False)
+        solve = tabular._dense_solver(a)
+        for rhs in (rng.normal(size=n), rng.normal(size=(n, 3))):
+            assert np.array_equal(solve(rhs), scipy.linalg.lu_solve(factors, rhs, check_finite=False))
+
+
+def test_a_singular_dense_system_warns_as_scipy_does():
+    import scipy.linalg
+
+    with pytest.warns(scipy.linalg.LinAlgWarning, match="Singular matrix"):
+        solve = tabular._dense_solver(np.zeros((2, 2)))
+    with np.errstate(all="ignore"):
+        assert not np.isfinite(solve(np.ones(2))).all()
