@@ -334,7 +334,8 @@ class RMAXQCore:
 
     def flat_one(self, state: Sequence[int]) -> int:
         """Flat index of one feature vector (checked against the feature ranges)."""
-        values = np.atleast_1d(np.asarray(state)).tolist()  # a Discrete observation is one integer
+        # a list (learn's checked observations) as it is; a Discrete observation is one integer
+        values = state if type(state) is list else np.atleast_1d(np.asarray(state)).tolist()
         if len(values) != len(self._nvec_list):
             raise ValueError(f"state {values} has {len(values)} features, expected {len(self._nvec_list)}")
         s = 0
@@ -507,9 +508,10 @@ class RMAXQCore:
     # -- composite models ----------------------------------------------------------------
 
     def ensure(self, task: str, flat: np.ndarray) -> None:
-        """Make sure ``task``'s model is cached at the given non-terminal flat states."""
+        """Make sure ``task``'s model is cached at the given non-terminal flat states (repeats
+        allowed: each missing state is a source once)."""
         cached = self.value[task]
-        missing = [s for s in flat.tolist() if s not in cached]
+        missing = [s for s in dict.fromkeys(flat.tolist()) if s not in cached]
         if missing:
             self._solve(task, missing)
 
@@ -541,13 +543,16 @@ class RMAXQCore:
         """
         k = len(self.children[task])
         space = self.space[task]
-        rows_of = np.asarray([index_of[u] * k for u in frontier.tolist()], dtype=np.int64)
+        states = frontier.tolist()
+        first_rows = [index_of[u] * k for u in states]  # each state's row of child 0
+        rows_of = None  # as an array, for the composite children
         r_row, r_val, t_row, t_next, t_p = rec["r_row"], rec["r"], rec["t_row"], rec["t_next"], rec["t_p"]
         known, n_actions, v_max = self.models[space.features].known.get, self.hierarchy.n_actions, self.v_max
         for j, child in enumerate(self.children[task]):
             a = self.child_action[task][j]
             if a >= 0:
-                for row, u in zip((rows_of + j).tolist(), frontier.tolist()):
+                for first, u in zip(first_rows, states):
+                    row = first + j
                     r_row.append(row)
                     model = known(u * n_actions + a)
                     if model is None:
@@ -559,21 +564,26 @@ class RMAXQCore:
                     t_p.extend(model[2])
                 continue
             child_space = self.space[child]
+            if rows_of is None:
+                rows_of = np.asarray(first_rows, dtype=np.int64)
             at = space.child_index(child_space, frontier)
             available = ~self._finished(child, at)
             if not available.any():
                 continue
             at, rows, parents = at[available], rows_of[available] + j, frontier[available]
-            self.ensure(child, np.unique(at))
+            self.ensure(child, at)
             values, exits = self.value[child], self.exits[child]
-            outcomes = [exits[c] for c in at.tolist()]
-            r_row.extend(rows.tolist())
-            r_val.extend(values[c] for c in at.tolist())
-            rec["uses"].extend(zip(rows.tolist(), [child] * len(at), at.tolist()))
-            lengths = np.fromiter((len(e[0]) for e in outcomes), dtype=np.int64, count=len(outcomes))
-            if lengths.sum() == 0:
+            at_states, row_list = at.tolist(), rows.tolist()
+            outcomes = [exits[c] for c in at_states]
+            r_row.extend(row_list)
+            r_val.extend([values[c] for c in at_states])
+            rec["uses"].extend(zip(row_list, [child] * len(at_states), at_states))
+            counts = [len(e[0]) for e in outcomes]
+            total = sum(counts)
+            if total == 0:
                 continue
-            child_exits = np.fromiter((x for e in outcomes for x in e[0]), dtype=np.int64, count=int(lengths.sum()))
+            lengths = np.array(counts, dtype=np.int64)
+            child_exits = np.fromiter((x for e in outcomes for x in e[0]), dtype=np.int64, count=total)
             lifted = child_exits if child_space.features == space.features else space.lift(child_space, np.repeat(parents, lengths), child_exits)
             t_row.extend(np.repeat(rows, lengths).tolist())
             t_next.extend(lifted.tolist())
@@ -694,7 +704,12 @@ class RMAXQCore:
             return [(_NO_STATES, _NO_PROBS)] * n
         direct = P_pi[:, n + nb :]
         through = P_pi[:, n : n + nb]
-        E_B = sp.csr_matrix((b_vals, (b_rows, b_cols)), shape=(nb, nx)) if nb else None
+        E_B = None  # the boundary's exit distributions: dense beside a dense envelope (no sparse build a solve)
+        if nb and dense:
+            E_B = np.zeros((nb, nx))
+            np.add.at(E_B, (np.asarray(b_rows, dtype=np.int64), np.asarray(b_cols, dtype=np.int64)), b_vals)
+        elif nb:
+            E_B = sp.csr_matrix((b_vals, (b_rows, b_cols)), shape=(nb, nx))
         per_row: list[list[tuple[int, float]]] = [[] for _ in range(n)]
         width = max(1, 4_000_000 // max(n, 1))  # exit columns solved at once
         for lo in range(0, nx, width):
@@ -704,7 +719,7 @@ class RMAXQCore:
                 part = direct[:, lo : min(hi, nt)]
                 rhs[:, : part.shape[1]] = part if dense else part.toarray()
             if E_B is not None:
-                rhs += through @ E_B[:, lo:hi].toarray()
+                rhs += through @ (E_B[:, lo:hi] if dense else E_B[:, lo:hi].toarray())
             if not rhs.any():
                 continue
             E = solve(rhs)

@@ -72,6 +72,7 @@ class StateIndex:
         self._radix = tuple(self.nvec.tolist())
         self._columns = list(self.features)
         self._stride_of = dict(zip(self.features, self.strides.tolist()))
+        self._child_strides: dict[tuple[int, ...], np.ndarray] = {}
 
     def index(self, states: np.ndarray) -> np.ndarray:
         """Flat indices ``int64[...]`` of full feature vectors ``[..., n_features]`` (a value out
@@ -102,15 +103,24 @@ class StateIndex:
         out[:, self._columns] = (flat[:, None] // self.strides) % self.nvec
         return out
 
+    def _strides_in(self, child: StateIndex) -> np.ndarray:
+        """These strides of the child's features (kept per child feature set)."""
+        mine = self._child_strides.get(child.features)
+        if mine is None:
+            mine = self._child_strides[child.features] = np.array([self._stride_of[f] for f in child.features], dtype=np.int64)
+        return mine
+
     def child_index(self, child: StateIndex, flat: np.ndarray) -> np.ndarray:
-        """The flat indices in ``child`` (whose features are a subset of these) of these states."""
-        return child.index(self.embed(flat))
+        """The flat indices in ``child`` (whose features are a subset of these) of these states:
+        each child feature's value read off by these strides, then indexed by the child's."""
+        flat = np.asarray(flat, dtype=np.int64).reshape(-1)
+        return ((flat[:, None] // self._strides_in(child)) % child.nvec) @ child.strides
 
     def lift(self, child: StateIndex, flat: np.ndarray, child_flat: np.ndarray) -> np.ndarray:
         """These states ``flat`` with the child's features set to those of ``child_flat`` (the
         features outside the child's keep their values)."""
         flat = np.asarray(flat, dtype=np.int64)
-        mine = np.array([self._stride_of[f] for f in child.features], dtype=np.int64)
+        mine = self._strides_in(child)
         old = ((flat[:, None] // mine) % child.nvec) @ mine
         new = ((np.asarray(child_flat, dtype=np.int64)[:, None] // child.strides) % child.nvec) @ mine
         return flat - old + new
@@ -245,7 +255,7 @@ def value_iteration(
         if tol is None:
             current = new
             continue
-        done = np.array_equal(new, current) if tol == 0 else float(np.max(np.abs(new - current))) <= tol
+        done = np.array_equal(new, current) if tol == 0 else float(abs(new - current).max()) <= tol  # methods: no numpy wrapper a sweep
         current = new
         if done:
             break
