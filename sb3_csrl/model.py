@@ -519,7 +519,7 @@ class FactoredModel:
         for prefix, table in tables:
             table.load_state_dict(groups.get(prefix, {}), checked=True)
         for (k, a), learner in self.parents.items():
-            learner.load_state_dict(groups.get(f"parents.{k}.{a}.", {}))
+            learner.load_state_dict(groups.get(f"parents.{k}.{a}.", {}), checked=trusted)
         self.sources = {key: self._source(key) for key in self.transitions}
         self.sources_version += 1
         self.changes = {key: n + 1 for key, n in self.changes.items()}

@@ -290,16 +290,25 @@ class FactorParents:
                 out[f"{i}.{name}"] = arr
         return out
 
-    def load_state_dict(self, state: Mapping[str, np.ndarray]) -> None:
-        """Restore :meth:`state_dict` (the factor must have the same candidates and settings)."""
+    def load_state_dict(self, state: Mapping[str, np.ndarray], checked: bool = False) -> None:
+        """Restore :meth:`state_dict` (the factor must have the same candidates and settings;
+        ``checked``: the subsets' counts are not checked again, a live model's own)."""
         status, agreements = np.asarray(state["status"]), np.asarray(state["agreements"])
         if len(status) != len(self.tests):
             raise ValueError(f"saved parent learning has {len(status)} candidate subsets for {self.candidates}, expected {len(self.tests)}")
+        per_test: dict[str, dict[str, np.ndarray]] = {}  # "i" -> the entries "i.<name>" by name, in one pass
+        for key, value in state.items():
+            test, _, name = key.partition(".")
+            if name:
+                per_test.setdefault(test, {})[name] = value
         for i, t in enumerate(self.tests):
             t.status, t.agreements = int(status[i]), int(agreements[i])
-            t.reference = {int(b): (int(p), int(v)) for b, p, v in np.asarray(state[f"{i}.reference"]).reshape(-1, 3).tolist()}
-            t.varied = [int(v) for v in np.asarray(state[f"{i}.varied"]).tolist()]
-            prefix, own = f"{i}.", (f"{i}.reference", f"{i}.varied")
-            t.counts.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix) and k not in own})
+            entries = dict(per_test.get(str(i), {}))
+            for own in ("reference", "varied"):
+                if own not in entries:
+                    raise KeyError(f"{i}.{own}")
+            t.reference = {int(b): (int(p), int(v)) for b, p, v in np.asarray(entries.pop("reference")).reshape(-1, 3).tolist()}
+            t.varied = [int(v) for v in np.asarray(entries.pop("varied")).tolist()]
+            t.counts.load_state_dict(entries, checked=checked)
         self._live = [t for t in self.tests if t.status != REFUTED]
         self.selected = self._best()
