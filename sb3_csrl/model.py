@@ -511,15 +511,14 @@ class FactoredModel:
         tables = [(f"transition.{k}.{a}.", table) for (k, a), table in self.transitions.items()]
         tables += [(f"reward.{a}.", table) for a, table in enumerate(self.rewards)]
         groups = _by_table(state)
-        for prefix, table in tables if not trusted else ():  # every table checked before any is restored
+        learners = [(f"parents.{k}.{a}.", learner) for (k, a), learner in self.parents.items()]
+        for prefix, table in [*tables, *learners] if not trusted else ():  # every table checked before any is restored
             try:
                 table.check_state(groups.get(prefix, {}))
             except (ValueError, KeyError) as e:
                 raise ValueError(f"model.{prefix}{str(e).strip(chr(39))}") from None
-        for prefix, table in tables:
+        for prefix, table in [*tables, *learners]:
             table.load_state_dict(groups.get(prefix, {}), checked=True)
-        for (k, a), learner in self.parents.items():
-            learner.load_state_dict(groups.get(f"parents.{k}.{a}.", {}), checked=trusted)
         self.sources = {key: self._source(key) for key in self.transitions}
         self.sources_version += 1
         self.changes = {key: n + 1 for key, n in self.changes.items()}

@@ -290,25 +290,44 @@ class FactorParents:
                 out[f"{i}.{name}"] = arr
         return out
 
-    def load_state_dict(self, state: Mapping[str, np.ndarray], checked: bool = False) -> None:
-        """Restore :meth:`state_dict` (the factor must have the same candidates and settings;
-        ``checked``: the subsets' counts are not checked again, a live model's own)."""
-        status, agreements = np.asarray(state["status"]), np.asarray(state["agreements"])
+    def _per_test(self, state: Mapping[str, np.ndarray]) -> list[dict[str, np.ndarray]]:
+        """A saved state's entries ``"i.<name>"`` per subset test ``i``, by name (one pass)."""
+        status = np.asarray(state["status"])
         if len(status) != len(self.tests):
             raise ValueError(f"saved parent learning has {len(status)} candidate subsets for {self.candidates}, expected {len(self.tests)}")
-        per_test: dict[str, dict[str, np.ndarray]] = {}  # "i" -> the entries "i.<name>" by name, in one pass
+        per_test: dict[str, dict[str, np.ndarray]] = {}
         for key, value in state.items():
             test, _, name = key.partition(".")
             if name:
                 per_test.setdefault(test, {})[name] = value
-        for i, t in enumerate(self.tests):
-            t.status, t.agreements = int(status[i]), int(agreements[i])
-            entries = dict(per_test.get(str(i), {}))
+        entries = [dict(per_test.get(str(i), {})) for i in range(len(self.tests))]
+        for i, mine in enumerate(entries):
             for own in ("reference", "varied"):
-                if own not in entries:
+                if own not in mine:
                     raise KeyError(f"{i}.{own}")
+        return entries
+
+    def check_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Refuse a saved state no learner could have made, before any of it is used: the
+        number of subsets, and each subset's counts (named ``i.<entry>``)."""
+        if "agreements" not in state:
+            raise KeyError("agreements")
+        for i, (t, mine) in enumerate(zip(self.tests, self._per_test(state))):
+            try:
+                t.counts.check_state({k: v for k, v in mine.items() if k not in ("reference", "varied")})
+            except (ValueError, KeyError) as e:
+                raise ValueError(f"{i}.{str(e).strip(chr(39))}") from None
+
+    def load_state_dict(self, state: Mapping[str, np.ndarray], checked: bool = False) -> None:
+        """Restore :meth:`state_dict` (the factor must have the same candidates and settings;
+        ``checked``: the caller checked it, :meth:`check_state`, or it is a live model's own)."""
+        if not checked:
+            self.check_state(state)
+        status, agreements = np.asarray(state["status"]), np.asarray(state["agreements"])
+        for i, (t, entries) in enumerate(zip(self.tests, self._per_test(state))):
+            t.status, t.agreements = int(status[i]), int(agreements[i])
             t.reference = {int(b): (int(p), int(v)) for b, p, v in np.asarray(entries.pop("reference")).reshape(-1, 3).tolist()}
             t.varied = [int(v) for v in np.asarray(entries.pop("varied")).tolist()]
-            t.counts.load_state_dict(entries, checked=checked)
+            t.counts.load_state_dict(entries, checked=True)
         self._live = [t for t in self.tests if t.status != REFUTED]
         self.selected = self._best()

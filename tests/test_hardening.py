@@ -695,3 +695,25 @@ def test_a_save_is_flushed_and_follows_symlinks_keeping_mode_and_owner(tmp_path,
     assert stat.S_IMODE(os.stat(target).st_mode) == 0o640
     if os.getuid() == 0:
         assert (os.stat(target).st_uid, os.stat(target).st_gid) == (1234, 1234)
+
+
+def test_parent_learning_counts_no_learner_could_make_are_refused_by_name_before_anything_is_restored(tmp_path):
+    """A parent-learning subset's counts are checked with every other table, before any is
+    restored: the error names the subset's table, and a live model refusing them keeps its own."""
+    model = CSRL(ENV_ID, seed=0, parent_learning=True).learn(800)
+    model.save(tmp_path / "m.zip")
+    corrupted = {}
+
+    def change(state):
+        key = next(k for k, v in state.items() if k.startswith("model.parents.") and k.endswith(".counts") and v.numel() and v.sum() > 0)
+        state[key].neg_()
+        corrupted.update({k[len("model."):]: v.numpy() for k, v in state.items() if k.startswith("model.")})
+        corrupted["key"] = key
+
+    rewrite(tmp_path / "m.zip", core=change)
+    with pytest.raises(ValueError, match=rf"m\.zip: core\.pth: {re.escape(corrupted['key'])} holds -\d+, below 0"):
+        CSRL.load(tmp_path / "m.zip")
+    before = learned_state(model)
+    with pytest.raises(ValueError, match=r"below 0"):
+        model.core.model.load_state_dict({k: v for k, v in corrupted.items() if k != "key"})
+    assert_same_state(before, learned_state(model))
