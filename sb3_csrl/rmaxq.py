@@ -157,9 +157,9 @@ class PrimitiveModels:
             "trans_count": trans_arr[:, 2].copy(),
         }
 
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        """Restore the counts of :meth:`state_dict` (checked first: whole, non-negative counts
-        that add up, finite rewards, states inside the model's space)."""
+    def check_state(self, state: dict[str, np.ndarray]) -> None:
+        """Refuse counts no learner could have made: whole, non-negative counts that add up,
+        finite rewards, states inside the model's space."""
         keys = check_saved("keys", state["keys"], 0, integer=True)
         visits = check_saved("visits", state["visits"], 0, integer=True)
         check_saved("reward_sum", state["reward_sum"])
@@ -175,6 +175,12 @@ class PrimitiveModels:
             summed[k] += c
         if any(summed[k] != v for k, v in zip(keys.tolist(), visits.tolist())):
             raise ValueError("trans_count: a pair's transition counts do not sum to its visits")
+
+    def load_state_dict(self, state: dict[str, np.ndarray], checked: bool = False) -> None:
+        """Restore the counts of :meth:`state_dict` (checked first, :meth:`check_state`, unless
+        the caller ``checked`` them)."""
+        if not checked:
+            self.check_state(state)
         self.visits = dict(zip(state["keys"].tolist(), state["visits"].tolist()))
         self.reward_sum = dict(zip(state["keys"].tolist(), state["reward_sum"].tolist()))
         self.next_counts = {k: {} for k in self.visits}
@@ -820,7 +826,8 @@ class RMAXQCore:
         return out
 
     def load_state_dict(self, state: dict[str, Any], strict: bool = True) -> None:
-        """Restore what :meth:`state_dict` saved."""
+        """Restore what :meth:`state_dict` saved, every model's counts checked before any is restored."""
+        saved = []
         for features, models in self.models.items():
             prefix = self._model_prefix(features)
             arrays = {k[len(prefix):]: v.numpy() for k, v in state.items() if k.startswith(prefix)}
@@ -831,10 +838,14 @@ class RMAXQCore:
                     f"{'another' if self.state_abstraction else 'no'} state abstraction or another MAXQ hierarchy"
                 )
             try:
-                models.load_state_dict(arrays)
-            except ValueError as e:
-                raise ValueError(f"{prefix}{e}") from None
-        self.steps = int(check_saved("steps", state["steps"].numpy(), 0, integer=True))
+                models.check_state(arrays)
+            except (ValueError, KeyError) as e:
+                raise ValueError(f"{prefix}{str(e).strip(chr(39))}") from None
+            saved.append((models, arrays))
+        steps = int(check_saved("steps", state["steps"].numpy(), 0, integer=True))
+        for models, arrays in saved:
+            models.load_state_dict(arrays, checked=True)
+        self.steps = steps
         for task in self.order:
             self.value[task].clear(), self.choice[task].clear(), self.exits[task].clear()
             self.block_of[task].clear(), self.warm[task].clear()

@@ -717,3 +717,19 @@ def test_parent_learning_counts_no_learner_could_make_are_refused_by_name_before
     with pytest.raises(ValueError, match=r"below 0"):
         model.core.model.load_state_dict({k: v for k, v in corrupted.items() if k != "key"})
     assert_same_state(before, learned_state(model))
+
+
+def test_rmaxq_refusing_counts_keeps_a_live_models_own():
+    """Every feature set's counts are checked before any is restored: a corrupt last set
+    leaves a live R-MAXQ model as it was (its counts and its solved models)."""
+    model = RMAXQ(ENV_ID, seed=0).learn(300)
+    core = model.core
+    assert len(core.models) > 1  # with state abstraction: a model per feature set
+    state = {k: v.clone() for k, v in RMAXQ(ENV_ID, seed=1).learn(600).core.state_dict().items()}  # other counts
+    last = core._model_prefix(list(core.models)[-1])
+    next(v for k, v in state.items() if k.startswith(last) and k.endswith("visits") and v.numel()).add_(5)
+    before, cached = learned_state(model), {t: dict(v) for t, v in core.value.items()}
+    with pytest.raises(ValueError, match=rf"{re.escape(last)}trans_count: .*do not sum to its visits"):
+        core.load_state_dict(state)
+    assert_same_state(before, learned_state(model))
+    assert {t: dict(v) for t, v in core.value.items()} == cached
