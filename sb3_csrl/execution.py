@@ -505,8 +505,32 @@ class CSRLCore:
                 raise ValueError(f"stack.depths: {depths.tolist()} does not split the {state['stack'].numel()} running tasks saved in 'stack'")
         check_saved("steps", state["steps"].numpy(), 0, integer=True)
         if "runs.progress" in state:
-            check_saved("runs.progress", state["runs.progress"].numpy())
-            check_saved("runs.start", state["runs.start"].numpy(), 0, integer=True)
+            progress = check_saved("runs.progress", state["runs.progress"].numpy())
+            start = check_saved("runs.start", state["runs.start"].numpy(), 0, integer=True)
+            running, F = state["stack"].numel(), len(self.hierarchy.features)
+            if progress.shape != (running, 3) or start.shape != (running, F):
+                raise ValueError(
+                    f"runs.progress and runs.start have shapes {progress.shape} and {start.shape}, expected "
+                    f"{(running, 3)} and {(running, F)} for the {running} running tasks saved in 'stack'"
+                )
+        for name, node in self.nodes.items():  # what the nodes restore: their arrays' shapes, pending rows inside them
+            for kind, array in (("values", node.values), ("reach", node.reach)):
+                if f"{kind}.{name}" in state and tuple(state[f"{kind}.{name}"].shape) != array.shape:
+                    raise ValueError(f"saved {kind} of node {name!r} have shape {tuple(state[f'{kind}.{name}'].shape)}, expected {array.shape}")
+            if f"pending.{name}" in state:
+                pending = check_saved(f"pending.{name}", state[f"pending.{name}"].numpy(), 0, integer=True).reshape(-1, 2)
+                if pending.size and (pending[:, 0].max() >= len(node.actions) or pending[:, 1].max() >= node.n_states):
+                    raise ValueError(f"pending.{name}: a row outside the node's {len(node.actions)} actions and {node.n_states} states")
+        for parent, selection in self.selections.items():
+            arrays = self._smdp_arrays(state, parent)
+            if arrays and hasattr(selection, "check_arrays"):
+                selection.check_arrays(arrays)
+
+    @staticmethod
+    def _smdp_arrays(state: dict[str, Any], parent: str) -> dict[str, np.ndarray]:
+        """A parent's saved SMDP-RMAX executions (``smdp.<parent>.*``) by name."""
+        prefix = f"smdp.{parent}."
+        return {k[len(prefix):]: v.numpy() for k, v in state.items() if k.startswith(prefix)}
 
     def _stack_names(self) -> list[str]:
         return ["root", *[n.name for n in self.hierarchy.nodes]]
@@ -524,10 +548,7 @@ class CSRLCore:
             node.m_local = int(state.get(f"threshold.{name}", th.tensor(node.m_local)))
             self.model.max_threshold = max(self.model.max_threshold, node.m_local)
             node.rebuild()
-            saved = state[f"values.{name}"].numpy()
-            if saved.shape != node.values.shape:
-                raise ValueError(f"saved values of node {name!r} have shape {saved.shape}, expected {node.values.shape}")
-            node.values[:] = saved
+            node.values[:] = state[f"values.{name}"].numpy()  # its shape checked above
             if f"reach.{name}" in state:  # saved before goal-directed ties: rebuild's values stand
                 node.reach[:] = state[f"reach.{name}"].numpy()
             if f"pending.{name}" in state:
@@ -545,8 +566,7 @@ class CSRLCore:
             self.executions.append(Execution(stack[at:at + depth], runs[at:at + depth]))
             at += depth
         for parent, selection in self.selections.items():
-            prefix = f"smdp.{parent}."
-            arrays = {k[len(prefix):]: v.numpy() for k, v in state.items() if k.startswith(prefix)}
+            arrays = self._smdp_arrays(state, parent)
             if arrays and hasattr(selection, "load_arrays"):
-                selection.load_arrays(arrays)
+                selection.load_arrays(arrays, checked=True)
         self.steps = int(state["steps"])

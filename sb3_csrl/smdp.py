@@ -1661,13 +1661,29 @@ class ExecutedTaskSelection(TaskSelection):
             "executions": np.asarray(self.executions, dtype=np.int64),
         }
 
-    def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
-        """Restore the executions of :meth:`state_arrays` (checked first: whole durations and
-        counts, finite returns, children of this parent)."""
+    def check_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Refuse executions no learner could have recorded: whole durations and counts, finite
+        returns, children of this parent, one start and end state of every feature per execution."""
+        for key in ("start", "child", "end", "duration", "ret", "ended", "executions"):
+            if key not in arrays:
+                raise ValueError(f"smdp.{self.parent}.{key} is missing")
         for key in ("duration", "executions"):
             check_saved(f"smdp.{self.parent}.{key}", arrays[key], 0, integer=True)
         check_saved(f"smdp.{self.parent}.ret", arrays["ret"])
-        check_saved(f"smdp.{self.parent}.child", arrays["child"], 0, len(self.names) - 1, integer=True)
+        child = check_saved(f"smdp.{self.parent}.child", arrays["child"], 0, len(self.names) - 1, integer=True)
+        n, F = len(child), len(self.core.hierarchy.features)
+        for key in ("start", "end"):
+            if np.shape(arrays[key]) != (n, F):
+                raise ValueError(f"smdp.{self.parent}.{key} has shape {np.shape(arrays[key])}, expected {(n, F)}")
+        for key in ("duration", "ret", "ended"):
+            if len(arrays[key]) != n:
+                raise ValueError(f"smdp.{self.parent}.{key} has {len(arrays[key])} entries for {n} executions")
+
+    def load_arrays(self, arrays: dict[str, np.ndarray], checked: bool = False) -> None:
+        """Restore the executions of :meth:`state_arrays` (checked first, :meth:`check_arrays`,
+        unless the caller ``checked`` them)."""
+        if not checked:
+            self.check_arrays(arrays)
         self._records.clear()
         for start, i, end, dur, ret, ended in zip(
             arrays["start"].tolist(), arrays["child"].tolist(), arrays["end"].tolist(),

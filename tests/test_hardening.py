@@ -733,3 +733,27 @@ def test_rmaxq_refusing_counts_keeps_a_live_models_own():
         core.load_state_dict(state)
     assert_same_state(before, learned_state(model))
     assert {t: dict(v) for t, v in core.value.items()} == cached
+
+
+LIVE_CORRUPTIONS = [
+    ("a node's values of another shape", lambda s: s.update({"values.get": s["values.get"][:-1]}), r"saved values of node 'get' have shape"),
+    ("an SMDP child that is no child", lambda s: s["smdp.root.child"].fill_(99), r"smdp\.root\.child holds 99"),
+    ("an SMDP start of another width", lambda s: s.update({"smdp.root.start": s["smdp.root.start"][:, :2]}), r"smdp\.root\.start has shape"),
+    ("a pending row outside its node", lambda s: s.update({"pending.get": s["pending.get"].new_tensor([[0, 10**6]])}), r"pending\.get: a row outside"),
+    ("running tasks' progress of another shape", lambda s: s.update({"runs.progress": s["runs.progress"][:, :2]}), r"runs\.progress and runs\.start have shapes"),
+]
+
+
+@pytest.mark.parametrize(("what", "corrupt", "match"), LIVE_CORRUPTIONS, ids=[c[0] for c in LIVE_CORRUPTIONS])
+def test_a_csrl_state_no_learner_could_make_is_refused_before_anything_is_restored(what, corrupt, match):
+    """Every part of a saved CSRL state (the nodes' arrays, their pending rows, the running
+    tasks, SMDP-RMAX's executions) is checked before any part is restored: a live model that
+    refuses another model's corrupted state keeps its own counts, values and tasks."""
+    model = CSRL(ENV_ID, seed=0, task_selection="smdp_rmax").learn(600)
+    other = CSRL(ENV_ID, seed=1, task_selection="smdp_rmax").learn(1500).core.state_dict()
+    assert other["smdp.root.child"].numel() and other["pending.get"].numel()  # the premise: there is something to corrupt
+    corrupt(other)
+    before = learned_state(model)
+    with pytest.raises(ValueError, match=match):
+        model.core.load_state_dict(other)
+    assert_same_state(before, learned_state(model))
