@@ -339,7 +339,17 @@ def test_a_network_policy_is_named(cls):
 # -- interruption and resumption -----------------------------------------------------------------
 
 
-def test_ctrl_c_during_the_step_bookkeeping_waits_for_its_end(monkeypatch):
+@pytest.fixture
+def ctrl_c():
+    """Python's own Ctrl-C handler for the test, whatever pytest was started with: a shell's
+    background job starts with SIGINT ignored, and then no signal raises KeyboardInterrupt (the
+    learner, too, leaves an ignored SIGINT ignored)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_ctrl_c_during_the_step_bookkeeping_waits_for_its_end(monkeypatch, ctrl_c):
     """A SIGINT that arrives while a step is being counted is raised once the step is whole:
     the step is counted in the model and in the run's counters, or not at all."""
     model = CSRL(ENV_ID, seed=0)
@@ -354,6 +364,26 @@ def test_ctrl_c_during_the_step_bookkeeping_waits_for_its_end(monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         model.learn(1_000)
     assert model.num_timesteps == 100 == model.core.steps
+
+
+def test_an_ignored_ctrl_c_stays_ignored(monkeypatch):
+    """A process that ignores SIGINT (a background job, ``nohup``) is not interrupted by one,
+    and learn leaves the disposition as it found it."""
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        model = CSRL(ENV_ID, seed=0)
+        observe = model.core.observe
+
+        def interrupted(*args, **kwargs):
+            if model.num_timesteps == 99:
+                os.kill(os.getpid(), signal.SIGINT)
+            observe(*args, **kwargs)
+
+        monkeypatch.setattr(model.core, "observe", interrupted)
+        model.learn(300)
+        assert model.num_timesteps == 300 and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_an_interrupt_on_an_episode_s_last_step_keeps_the_episode():
@@ -604,7 +634,7 @@ FAULT_CLASSES = [CSRL, FactoredRMAX, FactoredEpsilonGreedy, RMAXQ]
 @pytest.mark.parametrize("cls", FAULT_CLASSES)
 @pytest.mark.parametrize("where", ["before", "after"])
 @pytest.mark.parametrize("how", ["exception", "sigint"])
-def test_a_fault_inside_env_step_costs_nothing(cls, where, how):
+def test_a_fault_inside_env_step_costs_nothing(cls, where, how, ctrl_c):
     """The faulted run, continued, equals a run that never saw the fault and started a new
     episode at the same step (what the next learn does after a fault)."""
     at, more = 120, 300
