@@ -518,7 +518,9 @@ class CSRLCore:
                 if f"{kind}.{name}" in state and tuple(state[f"{kind}.{name}"].shape) != array.shape:
                     raise ValueError(f"saved {kind} of node {name!r} have shape {tuple(state[f'{kind}.{name}'].shape)}, expected {array.shape}")
             if f"pending.{name}" in state:
-                pending = check_saved(f"pending.{name}", state[f"pending.{name}"].numpy(), 0, integer=True).reshape(-1, 2)
+                pending = check_saved(f"pending.{name}", state[f"pending.{name}"].numpy(), 0, integer=True)
+                if pending.ndim != 2 or pending.shape[1] != 2:
+                    raise ValueError(f"pending.{name} has shape {pending.shape}, expected (rows, 2): (local action, state) pairs")
                 if pending.size and (pending[:, 0].max() >= len(node.actions) or pending[:, 1].max() >= node.n_states):
                     raise ValueError(f"pending.{name}: a row outside the node's {len(node.actions)} actions and {node.n_states} states")
         for parent, selection in self.selections.items():

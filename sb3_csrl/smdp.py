@@ -1676,8 +1676,8 @@ class ExecutedTaskSelection(TaskSelection):
             if np.shape(arrays[key]) != (n, F):
                 raise ValueError(f"smdp.{self.parent}.{key} has shape {np.shape(arrays[key])}, expected {(n, F)}")
         for key in ("duration", "ret", "ended"):
-            if len(arrays[key]) != n:
-                raise ValueError(f"smdp.{self.parent}.{key} has {len(arrays[key])} entries for {n} executions")
+            if np.shape(arrays[key]) != (n,):
+                raise ValueError(f"smdp.{self.parent}.{key} has shape {np.shape(arrays[key])}, expected ({n},): one entry per execution")
 
     def load_arrays(self, arrays: dict[str, np.ndarray], checked: bool = False) -> None:
         """Restore the executions of :meth:`state_arrays` (checked first, :meth:`check_arrays`,

@@ -295,8 +295,8 @@ def _dense_solver(a: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     ``scipy.linalg.lu_factor`` and ``lu_solve`` call, without their per-call wrapping (batches,
     checks), which cost ten times the solve of the small systems R-MAXQ solves by the thousand.
     A singular or empty ``a`` goes through scipy's functions, their warning included."""
-    lu, piv, info = dgetrf(a)
-    if info != 0 or a.size == 0:
+    lu, piv, info = dgetrf(a) if a.size else (None, None, -1)
+    if info != 0:
         factors = scipy.linalg.lu_factor(a, check_finite=False)
         return lambda rhs: scipy.linalg.lu_solve(factors, rhs, check_finite=False)
 
