@@ -308,6 +308,21 @@ class CountStore:
         """The slots of every row (the widest table's width, or more)."""
         return getattr(self, next(iter(self.slot_fields))).shape[1]
 
+    def copy_rows(self, other: CountStore) -> None:
+        """Take another store's rows, arrays copied (a deployment copy's counts, see
+        :meth:`sb3_csrl.model.FactoredModel.copy_counts`); both stores must hold the same tables.
+        The dense index is left to the tables (:meth:`_Rows.copy_rows`): only its entries in use."""
+        if (other.n_tables, other._index_used, tuple(other.row_fields), tuple(other.slot_fields)) != (
+            self.n_tables, self._index_used, tuple(self.row_fields), tuple(self.slot_fields)
+        ):
+            raise ValueError("the stores hold different tables: counts can be copied only between models of the same hierarchy")
+        for name in (*self.row_fields, *self.slot_fields):
+            setattr(self, name, getattr(other, name).copy())
+        self.used = other.used.copy()
+        self.n_known, self.width = other.n_known.copy(), other.width.copy()
+        self.scratch = np.zeros_like(other.scratch)
+        self.generation += 1
+
 
 class _Rows:
     """A table of rows allocated on first sight of a parent value, in a :class:`CountStore`
@@ -462,6 +477,19 @@ class _Rows:
                 getattr(self.store, name)[rows, : saved.shape[1]] = saved
             else:
                 getattr(self.store, name)[rows] = saved
+        self._refresh_all()
+
+    def copy_rows(self, other: _Rows) -> None:
+        """Take the rows of the same table of another model, whose store this table's store
+        has just copied (:meth:`CountStore.copy_rows`): what :meth:`load_state_dict` of its
+        :meth:`state_dict` restores, without the arrays in between; ``known`` by this table's ``m``."""
+        if self.index_start >= 0:
+            self.store.index[self.index_start + self.keys()] = 0  # this table's earlier entries
+        self.row_of, self._rows = dict(other.row_of), list(other._rows)
+        self._rows_array, self._keys_array = np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+        self.sorted_keys, self.sorted_rows = other.sorted_keys.copy(), other.sorted_rows.copy()
+        if self.index_start >= 0:
+            self.store.index[self.index_start + self.keys()] = self.rows()
         self._refresh_all()
 
     def _refresh_all(self) -> None:

@@ -388,7 +388,7 @@ class CSRLCore:
             task_selection=self.selector.deployed, stuck_patience=None,
             exploration="epsilon_greedy", unknown_value=self.model.pessimistic_value(self.gamma),
         )
-        twin.model.load_state_dict(self.model.state_dict(), trusted=True)  # the learner's own counts: nothing to check
+        twin.model.copy_counts(self.model)  # the learner's own counts, copied store to store
         twin.model.publish_empirical()
         for node in twin.nodes.values():
             node.rebuild()

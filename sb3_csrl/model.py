@@ -523,6 +523,27 @@ class FactoredModel:
         self.sources_version += 1
         self.changes = {key: n + 1 for key, n in self.changes.items()}
 
+    def copy_counts(self, other: FactoredModel) -> None:
+        """Take a live model's counts: what ``load_state_dict(other.state_dict(), trusted=True)``
+        restores, copied store to store (a deployment copy is made at every check of a
+        benchmark; the state dict's arrays were most of its cost). ``other`` must be a model of
+        the same hierarchy and parent learning; a row is known by this model's ``m``."""
+        if bool(self.parents) != bool(other.parents) or self.transitions.keys() != other.transitions.keys():
+            raise ValueError("counts can be copied only between models of the same hierarchy and parent learning")
+        self.version += 1
+        self.structure_version += 1
+        self.transition_store.copy_rows(other.transition_store)
+        self.reward_store.copy_rows(other.reward_store)
+        for key, table in self.transitions.items():
+            table.copy_rows(other.transitions[key])
+        for table, theirs in zip(self.rewards, other.rewards):
+            table.copy_rows(theirs)
+        for key, learner in self.parents.items():
+            learner.copy_tests(other.parents[key])
+        self.sources = {key: self._source(key) for key in self.transitions}
+        self.sources_version += 1
+        self.changes = {key: n + 1 for key, n in self.changes.items()}
+
     @property
     def epoch(self) -> tuple[int, int, int, int]:
         """What simulated outcomes of this model depend on: the one stamp task selection's cache

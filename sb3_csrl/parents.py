@@ -318,6 +318,16 @@ class FactorParents:
             except (ValueError, KeyError) as e:
                 raise ValueError(f"{i}.{str(e).strip(chr(39))}") from None
 
+    def copy_tests(self, other: FactorParents) -> None:
+        """Take the tests of the same factor of another model (their counts are copied with
+        the model's stores: :meth:`sb3_csrl.model.FactoredModel.copy_counts`)."""
+        for t, theirs in zip(self.tests, other.tests):
+            t.status, t.agreements = theirs.status, theirs.agreements
+            t.reference, t.varied = dict(theirs.reference), list(theirs.varied)
+            t.counts.copy_rows(theirs.counts)
+        self._live = [t for t in self.tests if t.status != REFUTED]
+        self.selected = self._best()
+
     def load_state_dict(self, state: Mapping[str, np.ndarray], checked: bool = False) -> None:
         """Restore :meth:`state_dict` (the factor must have the same candidates and settings;
         ``checked``: the caller checked it, :meth:`check_state`, or it is a live model's own)."""

@@ -147,3 +147,71 @@ def test_rmaxq_deployment_copy_follows_the_learner_like_a_fresh_copy(state_abstr
         np.testing.assert_allclose([twin.value[root][s] for s in fresh.value[root]], list(fresh.value[root].values()), rtol=1e-9, atol=1e-9)
         model.core._deployed = (model.core._deployed[0], twin)
     assert followed >= 3  # the copy was kept and followed, not rebuilt (a new lowest reward rebuilds it)
+
+
+def _copy_of(core: CSRLCore, how: str) -> CSRLCore:
+    """A deployment copy of ``core`` (:meth:`CSRLCore.deployed`'s settings) holding its counts, by ``how``."""
+    copy = CSRLCore(
+        core.hierarchy, core.settings, seed=core.base_seed, m=1, r_max=0.0, smdp_m=None, task_selection=core.selector.deployed,
+        stuck_patience=None, exploration="epsilon_greedy", unknown_value=core.model.pessimistic_value(core.gamma),
+    )
+    if how == "copy":
+        copy.model.copy_counts(core.model)
+    else:
+        copy.model.load_state_dict(core.model.state_dict(), trusted=True)
+    return copy
+
+
+@pytest.mark.parametrize("env_id, kwargs", [
+    ("CSRL/PickupPlace-v0", {"m": 3}), ("CSRL/PickupPlace-v0", {"parent_learning": True}), ("CSRL/Coffee-v0", {"m": 2}),
+])
+def test_the_deployment_copy_copies_the_counts_as_a_load_of_them_restores(env_id, kwargs):
+    """``FactoredModel.copy_counts`` (the deployment copy's load, store to store) gives the
+    tables ``load_state_dict(state_dict())`` restores, every row known by the copy's ``m``, and
+    the deployment copy plans as one loaded so, bit for bit; neither shares an array with the other."""
+    model = CSRL(env_id, seed=2, **kwargs)
+    earlier = None  # the last round's copy and its tables: the learner's steps since must not reach it
+    for _ in range(3):
+        model.learn(700, reset_num_timesteps=False)
+        if earlier is not None:
+            now = earlier[0].model.state_dict()
+            assert all(np.array_equal(now[k], v) for k, v in earlier[1].items())
+        core = model.core
+        before = core.model.state_dict()
+        copied, loaded = _copy_of(core, "copy"), _copy_of(core, "load")
+        saved_copy, saved_load = copied.model.state_dict(), loaded.model.state_dict()
+        after = core.model.state_dict()
+        assert saved_copy.keys() == saved_load.keys() == before.keys()
+        for name, value in saved_load.items():
+            assert np.array_equal(saved_copy[name], value), name
+            assert np.array_equal(before[name], after[name]), name
+        for table in (*copied.model.transitions.values(), *copied.model.rewards):
+            rows = table.rows()
+            assert np.array_equal(table.store.known[rows], table.store.total[rows] >= 1)
+            assert table.n_known == int(np.count_nonzero(table.store.total[rows] >= 1))
+            assert np.array_equal(table.lookup(table.keys()), rows)
+        earlier = (copied, saved_copy)
+        assert {k: v.features for k, v in copied.model.sources.items()} == {k: v.features for k, v in loaded.model.sources.items()}
+        core._deployed = None
+        twin = core.deployed()  # made by copy_counts
+        fresh = _copy_of(core, "load")
+        fresh.model.publish_empirical()
+        for name, node in twin.nodes.items():
+            other = fresh.nodes[name]
+            other.rebuild()
+            assert np.array_equal(node.values, other.values) and np.array_equal(node.reach, other.reach), name
+
+
+def test_counts_are_copied_only_between_models_of_one_hierarchy():
+    """Another hierarchy's (or parent learning's) counts are refused by name, the model unchanged."""
+    plain, learning = CSRL("CSRL/PickupPlace-v0", seed=0), CSRL("CSRL/PickupPlace-v0", seed=0, parent_learning=True)
+    plain.learn(300)
+    learning.learn(300)
+    saved = plain.core.model.state_dict()
+    with pytest.raises(ValueError, match="same hierarchy and parent learning"):
+        plain.core.model.copy_counts(learning.core.model)
+    coffee = CSRL("CSRL/Coffee-v0", seed=0)
+    with pytest.raises(ValueError, match="same hierarchy"):
+        plain.core.model.copy_counts(coffee.core.model)
+    after = plain.core.model.state_dict()
+    assert all(np.array_equal(after[k], v) for k, v in saved.items())
