@@ -404,3 +404,29 @@ def test_speed_command_prints_the_ratio_and_fails_above_max_ratio(capsys):
     assert "median ratio" in out and "floor us/step" in out and "loop us/step" in out and "own us/step" in out
     assert speed.main(["--steps", "400", "--seeds", "1", "--max-ratio", "0.001"]) == 1  # no learner is that fast
     assert "above --max-ratio" in capsys.readouterr().out
+
+
+def test_a_run_freezes_only_what_outlives_the_runs_before_it(monkeypatch):
+    """``execute`` keeps the process's objects out of the collector's full passes
+    (``gc.freeze``) after collecting what earlier runs left: an earlier run's model, cyclic
+    garbage once the run is over, is freed, not frozen for good."""
+    import gc
+    import weakref
+
+    made = []
+    real = runs_module.make_model
+
+    def spy(spec, tensorboard_log):
+        model = real(spec, tensorboard_log)
+        made.append(weakref.ref(model.core))
+        return model
+
+    monkeypatch.setattr(runs_module, "make_model", spy)
+    spec = runs_module.RunSpec("fig6", "csrl", "PickupPlace", 0, "CSRL", episodes=2)
+    try:
+        runs_module.execute(spec)
+        runs_module.execute(spec)
+        assert made[0]() is None  # the first run's core: collected before the second run froze the rest
+        assert gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()

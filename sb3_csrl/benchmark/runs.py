@@ -9,6 +9,7 @@ run's ``check`` measures on the trained model.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import importlib
 import json
@@ -225,7 +226,15 @@ def _algorithm_id(cls: str) -> str:
 
 
 def execute(spec: RunSpec, out: str | None = None) -> dict[str, Any]:
-    """Train the run of ``spec`` and measure it; TensorBoard logs go to ``out/tb`` if given."""
+    """Train the run of ``spec`` and measure it; TensorBoard logs go to ``out/tb`` if given.
+
+    What the process holds before the run (the imported libraries' objects, about 230,000) is
+    frozen out of Python's cyclic collector first (``gc.freeze``, after collecting what earlier
+    runs left): each full collection scanned all of it, 80-130 ms, about 0.5 s of an R-MAXQ run
+    and 0.1 s of the others on pickup and place. The run's own objects are collected as usual;
+    no result depends on when a collection runs."""
+    gc.collect()
+    gc.freeze()
     tensorboard_log = os.path.join(out, "tb", spec.suite, spec.env) if out else None
     model = make_model(spec, tensorboard_log)
     recorder = EpisodeRecorder(spec.episodes)
