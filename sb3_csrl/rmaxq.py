@@ -627,7 +627,117 @@ class RMAXQCore:
                         states.append(x)
                         nxt.append(x)
             frontier = np.asarray(nxt, dtype=np.int64)
-        self._solve_envelope(task, k, states, boundary, exit_of, rec, len(sources))
+        if len(states) > 1 or not self._solve_one(task, k, states[0], boundary, exit_of, rec):
+            self._solve_envelope(task, k, states, boundary, exit_of, rec, len(sources))
+
+    def _solve_one(self, task: str, k: int, s: int, boundary: dict[int, int], exit_of: dict[int, int], rec: dict[str, list]) -> bool:
+        """:meth:`_solve_envelope` of an envelope of one state, in plain Python: the same value
+        iteration, policy iteration and exit distributions, on scalars (two thirds of the
+        envelopes of a pickup-and-place run are one state, and numpy's calls cost ten times
+        their arithmetic there). Each choice ``j`` is ``Q_j = c_j + a_j V``, ``a_j`` its
+        discounted probability of staying. The sums run in another order than BLAS's: values
+        agree to rounding (about 1e-16). False, with nothing done, where the general path must
+        solve it (no child available: its error; a choice that stays for sure: a singular system)."""
+        R = [-np.inf] * k
+        for row, r in zip(rec["r_row"], rec["r"]):
+            R[row] = r
+        nb = len(boundary)
+        stay = [0.0] * k  # a_j
+        into: list[dict[int, float]] = [{} for _ in range(k)]  # per choice: boundary column -> weight
+        out: list[dict[int, float]] = [{} for _ in range(k)]  # per choice: exit column -> weight
+        for j, x, p in zip(rec["t_row"], rec["t_next"], rec["t_p"]):  # summed in order, as np.add.at sums them
+            if x == s:
+                stay[j] += p
+            elif x in boundary:
+                b = boundary[x]
+                into[j][b] = into[j].get(b, 0.0) + p
+            else:
+                e = exit_of[x]
+                out[j][e] = out[j].get(e, 0.0) + p
+        available = [j for j in range(k) if R[j] != -np.inf]
+        if not available or any(stay[j] >= 1.0 for j in available):
+            return False
+        value = self.value[task]
+        bstates = list(boundary)
+        V_B = [value[x] for x in bstates]
+        plan_R, fixed = R, V_B
+        if task in self.pseudo:  # chosen on R + R~ at the exits, from the boundary's pseudo-values
+            space = self.space[task]
+            bonus = pseudo_reward_values(
+                self.pseudo[task], self.hierarchy.columns(space.embed(np.fromiter(exit_of, dtype=np.int64, count=len(exit_of)))), len(exit_of)
+            ).tolist()
+            plan_R = [R[j] + sum(p * bonus[e] for e, p in out[j].items()) for j in range(k)]
+            fixed = [self.pvalue[task][x] for x in bstates]
+
+        def constant(rewards: list[float], values: list[float], j: int) -> float:  # c_j
+            return rewards[j] + sum(p * values[b] for b, p in into[j].items())
+
+        c = [constant(plan_R, fixed, j) for j in range(k)]
+
+        def backup(v: float) -> list[float]:
+            return [c[j] + stay[j] * v for j in range(k)]
+
+        def first_best(q: list[float]) -> int:
+            return q.index(max(q))
+
+        # value iteration (warm-started), as tabular.value_iteration
+        v, sweeps, tol = self.warm[task].get(s, 0.0), 0, self.tol
+        while self.max_sweeps is None or sweeps < self.max_sweeps:
+            new = max(backup(v))
+            sweeps += 1
+            done = tol is not None and (new == v if tol == 0 else abs(new - v) <= tol)
+            v = new
+            if done:
+                break
+        self.sweeps += sweeps
+        # policy iteration with exact evaluations, as tabular.policy_iteration
+        policy, iterations = first_best(backup(v)), 0
+        for _ in range(20):  # its limit for one state, 10 n + 10
+            v_pi = c[policy] / (1.0 - stay[policy])
+            q = backup(v_pi)
+            iterations += 1
+            current = q[policy]
+            if not max(q) > current + self.IMPROVE * (1.0 + abs(current)):
+                break
+            policy = first_best(q)
+        self.policy_iterations += iterations
+        best = max(q)
+        final = next(j for j in range(k) if q[j] >= best - self.TIE * (1.0 + abs(best)))  # tabular.greedy: the first tied
+        if final != policy:
+            policy = final
+            v_pi = c[policy] / (1.0 - stay[policy])
+        if task in self.pseudo:  # the value handed up: the chosen policy on the real rewards
+            self.pvalue[task][s] = v_pi
+            v_pi = constant(R, V_B, policy) / (1.0 - stay[policy])
+        # the exit distribution: the terminal exits, then those reached through boundary states
+        exit_states = list(exit_of)
+        rhs = [out[policy].get(e, 0.0) for e in range(len(exit_states))]
+        col = {x: e for e, x in enumerate(exit_states)}
+        exits = self.exits[task]
+        for x in bstates:
+            for e in exits[x][0]:
+                if e not in col:
+                    col[e] = len(exit_states)
+                    exit_states.append(e)
+                    rhs.append(0.0)
+        for b, w in into[policy].items():
+            for e, p in zip(*exits[bstates[b]]):
+                rhs[col[e]] += w * p
+        leave = 1.0 - stay[policy]
+        kept = [(x, r / leave) for x, r in zip(exit_states, rhs) if r / leave > 1e-14]
+        value[s] = v_pi
+        self.choice[task][s] = policy
+        exits[s] = (tuple(x for x, _ in kept), tuple(p for _, p in kept)) if kept else (_NO_STATES, _NO_PROBS)
+        bid = self._next_block
+        self._next_block += 1
+        self.block_of[task][s] = bid
+        self.blocks[bid] = (task, [s])
+        for b in {b for row in into for b in row}:  # the block reads its boundary states' blocks ...
+            self.dependents.setdefault(self.block_of[task][bstates[b]], set()).add(bid)
+        for _, child, x in rec["uses"]:  # ... and those of the child models it read
+            self.dependents.setdefault(self.block_of[child][x], set()).add(bid)
+        self.solves += 1
+        return True
 
     def _solve_envelope(self, task: str, k: int, states: list[int], boundary: dict[int, int], exit_of: dict[int, int], rec: dict[str, list], n_sources: int) -> None:
         """Value iteration then exact policy iteration on one envelope; cache values, choices and exits.

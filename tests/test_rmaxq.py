@@ -126,6 +126,67 @@ def test_incremental_models_equal_models_recomputed_from_the_counts():
     assert stats["invalidated_blocks"] > 0 and sum(map(len, model.core.dependents.values())) > 0
 
 
+
+def _shaped_maxq():
+    """Pickup and place's MAXQ hierarchy with a pseudo-reward of 1 on every navigate_t and on get."""
+    from csrl_envs.pickup_place import maxq_hierarchy
+
+    spec = maxq_hierarchy().to_dict()
+    for task in spec["tasks"]:
+        if task["name"].startswith("navigate_") or task["name"] == "get":
+            task["pseudo_reward"] = 1.0
+    return MaxQHierarchy.from_dict(spec)
+
+
+SINGLE_STATE_CASES = {
+    "pickup_place": lambda: (RMAXQ(ENV_ID, m=5, seed=0), 4000),
+    "full_states": lambda: (RMAXQ(ENV_ID, m=2, seed=1, state_abstraction=False), 1200),
+    "pseudo_rewards": lambda: (RMAXQ(gym.make(ENV_ID, sparse=True), m=1, maxq_hierarchy=_shaped_maxq(), seed=0), 3000),
+    "slippery": lambda: (RMAXQ(gym.make("FrozenLake-v1", is_slippery=True), m=3, seed=0, maxq_hierarchy=MaxQHierarchy(
+        {"cell": 16}, ["left", "down", "right", "up"], [MaxQTask("root", ["left", "down", "right", "up"])], r_max=1.0)), 3000),
+}
+
+
+@pytest.mark.parametrize("case", list(SINGLE_STATE_CASES))
+def test_one_state_envelopes_solve_as_the_general_solver_does(case, monkeypatch):
+    """``RMAXQCore._solve_one`` (an envelope of one state, in plain Python) caches what
+    ``_solve_envelope`` caches for it: learning with and without it gives the same values (to
+    rounding), choices, exit distributions, value-iteration sweeps and policies, on the learner
+    and its deployment copy; with pseudo-rewards and stochastic outcomes too."""
+    runs, taken = [], []
+    real = RMAXQCore._solve_one
+
+    def counted(self, *args):
+        done = real(self, *args)
+        taken.append(done)
+        return done
+
+    for fast in (True, False):
+        monkeypatch.setattr(RMAXQCore, "_solve_one", counted if fast else (lambda self, *args: False))
+        model, steps = SINGLE_STATE_CASES[case]()
+        model.learn(steps)
+        states = np.stack(np.meshgrid(*[np.arange(n) for n in model.core.nvec], indexing="ij"), -1).reshape(-1, len(model.core.nvec))
+        states = states[np.random.default_rng(0).permutation(len(states))[:1500]]  # queried: solved where learning did not
+        deploy = model.predict(states, deterministic=True)[0]
+        runs.append((model.core, model.core._deployed[1], model.predict(states)[0], deploy))
+    assert sum(taken) >= 10  # the one-state path was taken
+    (fast, fast_twin, fast_explore, fast_deploy), (general, general_twin, explore, deploy) = runs
+    np.testing.assert_array_equal(fast_explore, explore)
+    np.testing.assert_array_equal(fast_deploy, deploy)
+    for mine, theirs in ((fast, general), (fast_twin, general_twin)):
+        assert (mine.solves, mine.sweeps, mine.policy_iterations) == (theirs.solves, theirs.sweeps, theirs.policy_iterations)
+        for task in theirs.order:
+            assert mine.value[task].keys() == theirs.value[task].keys(), task
+            assert mine.choice[task] == theirs.choice[task], task
+            for s, v in theirs.value[task].items():
+                assert mine.value[task][s] == pytest.approx(v, rel=1e-12, abs=1e-12), (task, s)
+                (xs, ps), (ys, qs) = mine.exits[task][s], theirs.exits[task][s]
+                assert xs == ys and np.allclose(ps, qs, rtol=1e-12, atol=1e-15), (task, s)
+            for s, v in theirs.pvalue.get(task, {}).items():
+                assert mine.pvalue[task][s] == pytest.approx(v, rel=1e-12, abs=1e-12), (task, s)
+        assert mine.dependents == theirs.dependents
+
+
 # -- MAXQ specs ------------------------------------------------------------------------------
 
 
