@@ -861,18 +861,23 @@ class RMAXQCore:
             n_comp, labels = connected_components(graph, directed=True, connection="weak")
         else:
             n_comp, labels = 1, np.zeros(n, dtype=np.int64)
-        ids = list(range(self._next_block, self._next_block + n_comp))
+        first = self._next_block
+        ids = list(range(first, first + n_comp))
         self._next_block += n_comp
-        members: list[list[int]] = [[] for _ in range(n_comp)]
         value, choice, exits, block_of = self.value[task], self.choice[task], self.exits[task], self.block_of[task]
-        for i, (s, lab) in enumerate(zip(states, labels.tolist())):
-            value[s] = float(V[i])
-            choice[s] = int(policy[i])
-            exits[s] = exit_rows[i]
-            block_of[s] = ids[lab]
-            members[lab].append(s)
-        for lab, bid in enumerate(ids):
-            self.blocks[bid] = (task, members[lab])
+        value.update(zip(states, V.tolist()))
+        choice.update(zip(states, policy.tolist()))
+        exits.update(zip(states, exit_rows))
+        if n_comp == 1:
+            block_of.update(dict.fromkeys(states, first))
+            self.blocks[first] = (task, list(states))
+        else:
+            labs = labels.tolist()
+            block_of.update(zip(states, [first + lab for lab in labs]))
+            members: list[list[int]] = [[] for _ in range(n_comp)]
+            for s, lab in zip(states, labs):
+                members[lab].append(s)
+            self.blocks.update(zip(ids, [(task, m) for m in members]))
         if nb:  # a component that reads solved states depends on their blocks
             into = (cols >= n) & (cols < n + nb)
             pairs = set(zip(labels[t_u[into]].tolist(), (cols[into] - n).tolist()))
