@@ -308,14 +308,16 @@ class CountStore:
         """The slots of every row (the widest table's width, or more)."""
         return getattr(self, next(iter(self.slot_fields))).shape[1]
 
+    @property
+    def layout(self) -> tuple[Any, ...]:
+        """What two stores must share for one to copy the other's rows: their tables and fields."""
+        return self.n_tables, self._index_used, tuple(self.row_fields), tuple(self.slot_fields)
+
     def copy_rows(self, other: CountStore) -> None:
         """Take another store's rows, arrays copied (a deployment copy's counts, see
-        :meth:`sb3_csrl.model.FactoredModel.copy_counts`); both stores must hold the same tables.
-        The dense index is left to the tables (:meth:`_Rows.copy_rows`): only its entries in use."""
-        if (other.n_tables, other._index_used, tuple(other.row_fields), tuple(other.slot_fields)) != (
-            self.n_tables, self._index_used, tuple(self.row_fields), tuple(self.slot_fields)
-        ):
-            raise ValueError("the stores hold different tables: counts can be copied only between models of the same hierarchy")
+        :meth:`sb3_csrl.model.FactoredModel.copy_counts`, which checks that the two have one
+        :attr:`layout`). The dense index is left to the tables (:meth:`_Rows.copy_rows`): only
+        its entries in use."""
         for name in (*self.row_fields, *self.slot_fields):
             setattr(self, name, getattr(other, name).copy())
         self.used = other.used.copy()

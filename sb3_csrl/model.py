@@ -528,7 +528,14 @@ class FactoredModel:
         restores, copied store to store (a deployment copy is made at every check of a
         benchmark; the state dict's arrays were most of its cost). ``other`` must be a model of
         the same hierarchy and parent learning; a row is known by this model's ``m``."""
-        if bool(self.parents) != bool(other.parents) or self.transitions.keys() != other.transitions.keys():
+        def tables(model: FactoredModel) -> list[Any]:
+            return [*model.transitions.values(), *model.rewards, *(t.counts for p in model.parents.values() for t in p.tests)]
+
+        if (
+            (self.transitions.keys(), self.parents.keys()) != (other.transitions.keys(), other.parents.keys())
+            or [t.domain for t in tables(self)] != [t.domain for t in tables(other)]
+            or (self.transition_store.layout, self.reward_store.layout) != (other.transition_store.layout, other.reward_store.layout)
+        ):  # checked before anything is copied
             raise ValueError("counts can be copied only between models of the same hierarchy and parent learning")
         self.version += 1
         self.structure_version += 1

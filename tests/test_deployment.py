@@ -215,3 +215,17 @@ def test_counts_are_copied_only_between_models_of_one_hierarchy():
         plain.core.model.copy_counts(coffee.core.model)
     after = plain.core.model.state_dict()
     assert all(np.array_equal(after[k], v) for k, v in saved.items())
+    # the same factors over other domains: refused before anything is copied
+    from sb3_csrl import Hierarchy, Task
+    from sb3_csrl.model import FactoredModel
+
+    def model(n: int) -> FactoredModel:
+        return FactoredModel(Hierarchy(features={"x": n}, actions=["a"], nodes=[Task("t", ["x"], ["a"], goal={"x": 0})], root=["t"], r_max=1.0), 1)
+
+    small, large = model(3), model(4)
+    small.observe([1], 0, -1.0, [2], False)
+    large.observe([3], 0, -1.0, [2], False)
+    before = small.state_dict()
+    with pytest.raises(ValueError, match="same hierarchy"):
+        small.copy_counts(large)
+    assert all(np.array_equal(small.state_dict()[k], v) for k, v in before.items())
