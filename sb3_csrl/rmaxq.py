@@ -85,7 +85,7 @@ from sb3_csrl.maxq import MaxQHierarchy
 from sb3_csrl.model import check_saved, optimistic_value
 from sb3_csrl.settings import RMAXQSettings
 from sb3_csrl.tabular import (
-    StateIndex, choice_mdp, evaluate_policy, greedy, policy_iteration, q_values, transition_matrix, value_iteration,
+    StateIndex, choice_mdp, evaluate_policy, greedy, policy_iteration, q_values, solve_one_state, transition_matrix, value_iteration,
 )
 from sb3_csrl.wrappers import find_maxq_hierarchy
 
@@ -632,16 +632,16 @@ class RMAXQCore:
 
     def _solve_one(self, task: str, k: int, s: int, boundary: dict[int, int], exit_of: dict[int, int], rec: dict[str, list]) -> bool:
         """:meth:`_solve_envelope` of an envelope of one state, in plain Python: the same value
-        iteration, policy iteration and exit distributions, on scalars (two thirds of the
-        envelopes of a pickup-and-place run are one state, and numpy's calls cost ten times
-        their arithmetic there). Each choice ``j`` is ``Q_j = c_j + a_j V``, ``a_j`` its
-        discounted probability of staying. The sums run in another order than BLAS's: values
-        agree to rounding (about 1e-16). False, with nothing done, where the general path must
-        solve it (no child available: its error; a choice that stays for sure: a singular system)."""
+        iteration and policy iteration (:func:`sb3_csrl.tabular.solve_one_state`), exit
+        distribution and cache block, on scalars (two thirds of the envelopes of a
+        pickup-and-place run are one state, and numpy's calls cost ten times their arithmetic
+        there). Each choice ``j`` is ``Q_j = c_j + a_j V``, ``a_j`` its discounted probability of
+        staying. The sums run in another order than BLAS's: values agree to rounding. False, with
+        nothing done, where the general path must solve it (no child available: its error; a
+        choice that stays for sure: a singular system)."""
         R = [-np.inf] * k
         for row, r in zip(rec["r_row"], rec["r"]):
             R[row] = r
-        nb = len(boundary)
         stay = [0.0] * k  # a_j
         into: list[dict[int, float]] = [{} for _ in range(k)]  # per choice: boundary column -> weight
         out: list[dict[int, float]] = [{} for _ in range(k)]  # per choice: exit column -> weight
@@ -673,39 +673,11 @@ class RMAXQCore:
             return rewards[j] + sum(p * values[b] for b, p in into[j].items())
 
         c = [constant(plan_R, fixed, j) for j in range(k)]
-
-        def backup(v: float) -> list[float]:
-            return [c[j] + stay[j] * v for j in range(k)]
-
-        def first_best(q: list[float]) -> int:
-            return q.index(max(q))
-
-        # value iteration (warm-started), as tabular.value_iteration
-        v, sweeps, tol = self.warm[task].get(s, 0.0), 0, self.tol
-        while self.max_sweeps is None or sweeps < self.max_sweeps:
-            new = max(backup(v))
-            sweeps += 1
-            done = tol is not None and (new == v if tol == 0 else abs(new - v) <= tol)
-            v = new
-            if done:
-                break
+        policy, v_pi, sweeps, iterations = solve_one_state(
+            c, stay, self.warm[task].get(s, 0.0), self.tol, self.max_sweeps, self.IMPROVE, self.TIE
+        )
         self.sweeps += sweeps
-        # policy iteration with exact evaluations, as tabular.policy_iteration
-        policy, iterations = first_best(backup(v)), 0
-        for _ in range(20):  # its limit for one state, 10 n + 10
-            v_pi = c[policy] / (1.0 - stay[policy])
-            q = backup(v_pi)
-            iterations += 1
-            current = q[policy]
-            if not max(q) > current + self.IMPROVE * (1.0 + abs(current)):
-                break
-            policy = first_best(q)
         self.policy_iterations += iterations
-        best = max(q)
-        final = next(j for j in range(k) if q[j] >= best - self.TIE * (1.0 + abs(best)))  # tabular.greedy: the first tied
-        if final != policy:
-            policy = final
-            v_pi = c[policy] / (1.0 - stay[policy])
         if task in self.pseudo:  # the value handed up: the chosen policy on the real rewards
             self.pvalue[task][s] = v_pi
             v_pi = constant(R, V_B, policy) / (1.0 - stay[policy])

@@ -262,6 +262,46 @@ def value_iteration(
     return current, sweeps
 
 
+
+def solve_one_state(
+    c: list[float], stay: list[float], value: float, tol: float | None, max_sweeps: int | None, improve_rtol: float, tie: float
+) -> tuple[int, float, int, int]:
+    """:func:`value_iteration` from ``value``, then :func:`policy_iteration` and :func:`greedy`,
+    of a :class:`ChoiceMDP` of one state, on Python floats (``Q_j = c[j] + stay[j] * V``: the
+    choice's reward and fixed columns' values, and its discounted probability of staying; ``-inf``
+    where not available; every ``stay < 1``). Returns the policy (a choice), its exact value, and
+    the sweeps and evaluations, as the array functions count them."""
+    k = len(c)
+
+    def backup(v: float) -> list[float]:
+        return [c[j] + stay[j] * v for j in range(k)]
+
+    def first_best(q: list[float]) -> int:
+        return q.index(max(q))
+
+    sweeps = 0
+    while max_sweeps is None or sweeps < max_sweeps:
+        new = max(backup(value))
+        sweeps += 1
+        done = tol is not None and (new == value if tol == 0 else abs(new - value) <= tol)
+        value = new
+        if done:
+            break
+    policy, iterations = first_best(backup(value)), 0
+    for _ in range(20):  # policy_iteration's limit for one state, 10 n + 10
+        exact = c[policy] / (1.0 - stay[policy])
+        q = backup(exact)
+        iterations += 1
+        current = q[policy]
+        if not max(q) > current + improve_rtol * (1.0 + abs(current)):
+            break
+        policy = first_best(q)
+    best = max(q)
+    final = next(j for j in range(k) if q[j] >= (best if tie == 0 else best - tie * (1.0 + abs(best))))  # greedy: the first tied
+    if final != policy:
+        policy, exact = final, c[final] / (1.0 - stay[final])
+    return policy, exact, sweeps, iterations
+
 def tied(q: np.ndarray, tie: float = 0.0, relative: bool = True) -> np.ndarray:
     """``bool[n, k]``: the choices within ``tie * (1 + |best|)`` (``relative``) or ``tie`` of
     each state's best ``Q``."""

@@ -306,3 +306,42 @@ def test_a_singular_dense_system_warns_as_scipy_does():
         solve = tabular._dense_solver(np.zeros((2, 2)))
     with np.errstate(all="ignore"):
         assert not np.isfinite(solve(np.ones(2))).all()
+
+
+def _one_state_case(seed: int) -> bool:
+    """One random case of the test below; True if policy iteration improved the first choice."""
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(1, 6))
+    gamma = 0.95
+    stay = (gamma * rng.uniform(0, 1, k) * (rng.random(k) < 0.6)).tolist()
+    fixed = rng.normal(size=3)
+    to_fixed = gamma * rng.dirichlet(np.ones(3), size=k) * (1 - np.array(stay)[:, None] / gamma)
+    reward = rng.normal(size=k)
+    if k > 1 and seed % 3 == 0:  # an exact tie between two choices
+        reward[1], stay[1], to_fixed[1] = reward[0], stay[0], to_fixed[0]
+    if k > 2 and seed % 4 == 1:  # a choice not available
+        reward[2] = -np.inf
+    M = np.concatenate([np.array(stay)[:, None], to_fixed], axis=1)
+    mdp = tabular.choice_mdp(reward, M, k, fixed)
+    tol, improve, tie = 1e-6, 1e-11, 1e-9
+    sweeps_cap = 100 if seed % 2 else 1  # one sweep from far off: policy iteration has to improve the choice
+    start = float(rng.normal(scale=1 if seed % 2 else 50))
+    V, sweeps = tabular.value_iteration(mdp, np.array([start]), tol, sweeps_cap)
+    policy, evaluation, Q, iterations = tabular.policy_iteration(mdp, tabular.q_values(mdp, V).argmax(axis=1), improve)
+    final = tabular.greedy(Q, tie)
+    if not np.array_equal(final, policy):
+        policy, evaluation = final, tabular.evaluate_policy(mdp, final)
+    c = [float(r + to_fixed[j] @ fixed) for j, r in enumerate(reward)]
+    choice, value, my_sweeps, my_iterations = tabular.solve_one_state(c, stay, start, tol, sweeps_cap, improve, tie)
+    assert (choice, my_sweeps, my_iterations) == (int(policy[0]), sweeps, iterations)
+    assert value == pytest.approx(float(evaluation.values[0]), rel=1e-12, abs=1e-12)
+    return iterations > 1
+
+
+def test_one_state_solver_agrees_with_the_array_solvers():
+    """``solve_one_state`` (R-MAXQ's envelopes of one state) gives what value iteration, policy
+    iteration and the first tied choice give on the one-state ``ChoiceMDP``: the same choice,
+    sweeps and evaluations, the value to rounding; ties, unavailable choices and improvements
+    included (40 random cases)."""
+    improved = [_one_state_case(seed) for seed in range(40)]
+    assert sum(improved) >= 3  # policy iteration's improvement step is reached
