@@ -262,7 +262,6 @@ def value_iteration(
     return current, sweeps
 
 
-
 def solve_one_state(
     c: list[float], stay: list[float], value: float, tol: float | None, max_sweeps: int | None, improve_rtol: float, tie: float
 ) -> tuple[int, float, int, int]:
@@ -301,6 +300,7 @@ def solve_one_state(
     if final != policy:
         policy, exact = final, c[final] / (1.0 - stay[final])
     return policy, exact, sweeps, iterations
+
 
 def tied(q: np.ndarray, tie: float = 0.0, relative: bool = True) -> np.ndarray:
     """``bool[n, k]``: the choices within ``tie * (1 + |best|)`` (``relative``) or ``tie`` of
