@@ -480,12 +480,16 @@ class FactoredModel:
                 out[f"parents.{k}.{a}.{name}"] = arr
         return out
 
+    def _count_tables(self) -> list[Any]:
+        """Every count table: the transitions', the rewards', parent learning's subsets'."""
+        return [*self.transitions.values(), *self.rewards, *(t.counts for p in self.parents.values() for t in p.tests)]
+
     def publish_empirical(self) -> None:
         """Publish every row's empirical distribution, reward and termination as they stand,
         every row seen ``m`` times being known (no ``replan_delta`` lag). The deployment model
         (:meth:`sb3_csrl.execution.CSRLCore.deployed`) is a copy of the counts with ``m=1``
         published so: every pair seen at least once is known with what it was seen to do."""
-        for table in [*self.transitions.values(), *self.rewards, *(t.counts for p in self.parents.values() for t in p.tests)]:
+        for table in self._count_tables():
             table.republish()
         self.version += 1
         self.changes = {key: n + 1 for key, n in self.changes.items()}
@@ -528,12 +532,10 @@ class FactoredModel:
         restores, copied store to store (a deployment copy is made at every check of a
         benchmark; the state dict's arrays were most of its cost). ``other`` must be a model of
         the same hierarchy and parent learning; a row is known by this model's ``m``."""
-        def tables(model: FactoredModel) -> list[Any]:
-            return [*model.transitions.values(), *model.rewards, *(t.counts for p in model.parents.values() for t in p.tests)]
-
+        mine, theirs = self._count_tables(), other._count_tables()
         if (
             (self.transitions.keys(), self.parents.keys()) != (other.transitions.keys(), other.parents.keys())
-            or [t.domain for t in tables(self)] != [t.domain for t in tables(other)]
+            or [t.domain for t in mine] != [t.domain for t in theirs]
             or (self.transition_store.layout, self.reward_store.layout) != (other.transition_store.layout, other.reward_store.layout)
         ):  # checked before anything is copied
             raise ValueError("counts can be copied only between models of the same hierarchy and parent learning")
@@ -541,10 +543,8 @@ class FactoredModel:
         self.structure_version += 1
         self.transition_store.copy_rows(other.transition_store)
         self.reward_store.copy_rows(other.reward_store)
-        for key, table in self.transitions.items():
-            table.copy_rows(other.transitions[key])
-        for table, theirs in zip(self.rewards, other.rewards):
-            table.copy_rows(theirs)
+        for table, source in zip(mine, theirs):
+            table.copy_rows(source)
         for key, learner in self.parents.items():
             learner.copy_tests(other.parents[key])
         self.sources = {key: self._source(key) for key in self.transitions}

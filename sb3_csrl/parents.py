@@ -320,11 +320,10 @@ class FactorParents:
 
     def copy_tests(self, other: FactorParents) -> None:
         """Take the tests of the same factor of another model (their counts are copied with
-        the model's stores: :meth:`sb3_csrl.model.FactoredModel.copy_counts`)."""
+        the model's other tables: :meth:`sb3_csrl.model.FactoredModel.copy_counts`)."""
         for t, theirs in zip(self.tests, other.tests):
             t.status, t.agreements = theirs.status, theirs.agreements
             t.reference, t.varied = dict(theirs.reference), list(theirs.varied)
-            t.counts.copy_rows(theirs.counts)
         self._live = [t for t in self.tests if t.status != REFUTED]
         self.selected = self._best()
 

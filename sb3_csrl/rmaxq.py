@@ -681,17 +681,10 @@ class RMAXQCore:
         if task in self.pseudo:  # the value handed up: the chosen policy on the real rewards
             self.pvalue[task][s] = v_pi
             v_pi = constant(R, V_B, policy) / (1.0 - stay[policy])
-        # the exit distribution: the terminal exits, then those reached through boundary states
-        exit_states = list(exit_of)
-        rhs = [out[policy].get(e, 0.0) for e in range(len(exit_states))]
-        col = {x: e for e, x in enumerate(exit_states)}
+        # the exit distribution, over _exit_columns' order
+        exit_states, col = self._exit_columns(task, list(exit_of), bstates)
         exits = self.exits[task]
-        for x in bstates:
-            for e in exits[x][0]:
-                if e not in col:
-                    col[e] = len(exit_states)
-                    exit_states.append(e)
-                    rhs.append(0.0)
+        rhs = [out[policy].get(e, 0.0) for e in range(len(exit_of))] + [0.0] * (len(exit_states) - len(exit_of))
         for b, w in into[policy].items():
             for e, p in zip(*exits[bstates[b]]):
                 rhs[col[e]] += w * p
@@ -772,18 +765,25 @@ class RMAXQCore:
             self.pvalue[task].update(zip(states, pseudo_values.tolist()))
         self.solves += 1
 
+    def _exit_columns(self, task: str, terminal: list[int], bstates: list[int]) -> tuple[list[int], dict[int, int]]:
+        """An envelope's exit states in column order, and each one's column: its terminal
+        states, then those reached only through its boundary states (as their exits list them)."""
+        exit_states = list(terminal)
+        col = {x: j for j, x in enumerate(terminal)}
+        exits = self.exits[task]
+        for x in bstates:
+            for e in exits[x][0]:
+                if e not in col:
+                    col[e] = len(exit_states)
+                    exit_states.append(e)
+        return exit_states, col
+
     def _exit_distributions(self, task: str, solve: Any, P_pi: Any, n: int, nb: int, bstates: list[int], terminal: list[int], dense: bool) -> list[tuple[tuple[int, ...], tuple[float, ...]]]:
         """``P_i(x|s)`` per envelope state: ``(I - P_pi^NN) E = P_pi^NX + P_pi^NB E_B`` (in column chunks)."""
-        # Exit columns: the envelope's terminal states, then those reached only through boundary states.
-        exit_states = list(terminal)
-        exit_col = {x: j for j, x in enumerate(terminal)}
+        exit_states, exit_col = self._exit_columns(task, terminal, bstates)
         b_rows, b_cols, b_vals = [], [], []
         for i, x in enumerate(bstates):
             ex, pr = self.exits[task][x]
-            for e in ex:
-                if e not in exit_col:
-                    exit_col[e] = len(exit_states)
-                    exit_states.append(e)
             b_rows.extend([i] * len(ex))
             b_cols.extend(exit_col[e] for e in ex)
             b_vals.extend(pr)
