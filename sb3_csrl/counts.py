@@ -96,7 +96,7 @@ def pairwise_sum(a: np.ndarray, start: int, n: int) -> float:
     return pairwise_sum(a, start, half) + pairwise_sum(a, start + half, n - half)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def find_slot(values, counts, row, value):
     """``(slot, used)``: the slot of ``value`` in the row (-1: not seen from it) and the slots the
     row uses (they fill in order: the first empty one ends them)."""
@@ -111,7 +111,7 @@ def find_slot(values, counts, row, value):
     return slot, used
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def claim_slot(values, row, value, used, t, width):
     """Put a value first seen from the row in its first free slot ``used`` (the table ``t``'s
     width grows with it); returns the slot."""
@@ -121,7 +121,7 @@ def claim_slot(values, row, value, used, t, width):
     return used
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def count_transition(t, row, value, m, delta, total, values, counts, probs, known, n_known, width, scratch) -> int:
     """Count one transition of table ``t`` from its row ``row`` to next value ``value``
     (Algorithm 1, lines 26-27). Returns ``NO_SLOT`` (nothing counted) when the row has no
@@ -156,7 +156,7 @@ def count_transition(t, row, value, m, delta, total, values, counts, probs, know
     return flags | CHANGED
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def count_reward(
     t, row, reward, terminated, outcome, m, delta, learned_termination, total, known, n_known, width,
     reward_sum, reward_scale, done_sum, mean_reward, done_prob, outcomes, outcome_n, outcome_done, outcome_prob, outcome_published,
@@ -651,7 +651,7 @@ RAISED = 4
 known there, see :meth:`sb3_csrl.model.NodeModel.raise_threshold`)."""
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _parent_value(state, feat, stride, n):
     value = 0
     for i in range(n):
@@ -659,7 +659,7 @@ def _parent_value(state, feat, stride, n):
     return value
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _has_slot(values, counts, row, value):
     """The row saw ``value`` already, or has a free slot for it."""
     slot, used = find_slot(values, counts, row, value)
@@ -673,16 +673,7 @@ the parent values the step sees first), or a transition (reward) row must get on
 
 
 @njit(cache=True)
-def count_step(
-    action, state, next_state, reward, terminated, m, delta, learned_termination, any_raised, events, new_rows,
-    # the step's plan: per (action, component) the factor's table and the parent digits, per component the value digits
-    table_of, parent_feat, parent_stride, parent_n, value_feat, value_stride, value_n, raised,
-    # the transition store
-    index_start, index, used, total, values, counts, probs, known, n_known, width, scratch,
-    # the reward store (table ``action``: each action's reward table)
-    r_feat, r_stride, r_n, r_index_start, r_raised, r_index, r_used, r_total, r_known, r_n_known, r_width,
-    reward_sum, reward_scale, done_sum, mean_reward, done_prob, outcomes, outcome_n, outcome_done, outcome_prob, outcome_published,
-):
+def count_step(action, step, reward, terminated, bundle):
     """Count one real transition in every factor of ``action`` and in its reward (Algorithm 1,
     lines 25-28), as :meth:`TransitionCounts.add` and :meth:`RewardCounts.add` would one by one.
 
@@ -692,7 +683,25 @@ def count_step(
     into ``events`` and returns ``(events, new rows)``. Counts nothing and returns
     ``(NEEDS_ROOM, 0)`` when a store has no room for the new rows, ``(NEEDS_SLOT, 0)``
     (``NEEDS_REWARD_SLOT``) when a row has no free slot for the value: the caller grows the
-    store and calls again."""
+    store and calls again.
+
+    ``step`` holds the state's feature values, then the next state's; ``bundle`` (a
+    :class:`StepArguments`) the plan, the thresholds and the stores' arrays, unpacked here once.
+    The helpers above are inlined: a compiled call with array arguments acquires and releases
+    every array it is given (two atomic operations each), and those were two thirds of a step's
+    count."""
+    (
+        m, delta, learned_termination, any_raised, events, new_rows,
+        # the step's plan: per (action, component) the factor's table and the parent digits, per component the value digits
+        table_of, parent_feat, parent_stride, parent_n, value_feat, value_stride, value_n, raised,
+        # the transition store
+        index_start, index, used, total, values, counts, probs, known, n_known, width, scratch,
+        # the reward store (table ``action``: each action's reward table)
+        r_feat, r_stride, r_n, r_index_start, r_raised, r_index, r_used, r_total, r_known, r_n_known, r_width,
+        reward_sum, reward_scale, done_sum, mean_reward, done_prob, outcomes, outcome_n, outcome_done, outcome_prob, outcome_published,
+    ) = bundle.arguments
+    half = step.shape[0] // 2
+    state, next_state = step[:half], step[half:]
     K = table_of.shape[1]
     r_parent = _parent_value(state, r_feat[action], r_stride[action], r_n[action])
     r_outcome = _parent_value(next_state, r_feat[action], r_stride[action], r_n[action])
@@ -772,7 +781,7 @@ class StepArgumentsType(types.StructRef):
 
 
 class StepArguments(structref.StructRefProxy):
-    """:func:`count_step`'s arguments after the step's own five (the plan, the thresholds and
+    """:func:`count_step`'s arguments after the step's own four (the plan, the thresholds and
     the stores' arrays), held in one compiled object: a call with one such argument costs
     about a fifth of one with the fifty (numba checks the type of each argument of every
     call). Built again whenever a store replaces an array or a threshold is raised."""
@@ -788,10 +797,3 @@ structref.define_boxing(StepArgumentsType, StepArguments)
 @njit(cache=True)
 def _new_step_arguments(arguments):
     return StepArguments(arguments)
-
-
-@njit(cache=True)
-def count_bundled_step(action, state, next_state, reward, terminated, bundle):
-    """:func:`count_step` with its arguments after the step's own from ``bundle`` (a
-    :class:`StepArguments`): Algorithm 1, lines 25-28, in one compiled call per step."""
-    return count_step(action, state, next_state, reward, terminated, *bundle.arguments)

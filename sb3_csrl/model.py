@@ -29,13 +29,14 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
+import numba
 import numpy as np
 from numba import njit
 
 from sb3_csrl import planning
 from sb3_csrl.counts import (  # noqa: F401  (DENSE_INDEX_LIMIT and check_saved: read through this module too)
     CHANGED, DENSE_INDEX_LIMIT, NEEDS_ROOM, NEEDS_SLOT, RAISED, STRUCTURAL, CountStore, RewardCounts, StepArguments, TransitionCounts,
-    check_saved, count_bundled_step,
+    check_saved, count_step,
 )
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, condition_mask, mixed_radix
@@ -54,6 +55,19 @@ MAX_NODE_STATES = 20_000_000
 
 
 _NO_RAISED = (np.zeros((1, 1), dtype=np.int64), np.zeros(1, dtype=np.int64))
+
+
+def compiled_entry(dispatcher: Any, *args: Any) -> Any:
+    """``dispatcher``'s compiled function for the numba types of ``args`` (compiled, or loaded
+    from numba's cache, if need be), to be called without the dispatcher. The dispatcher types
+    every argument of every call, and typing a compiled object (a bundle) costs more than the
+    learner's small kernels do; the compiled function itself checks nothing, so its caller
+    gives arguments of exactly these types on every call (ints, floats, bools, C-contiguous
+    arrays of the same dtype and dimensions, the same kind of bundle)."""
+    signature = tuple(numba.typeof(a) for a in args)
+    if signature not in dispatcher.overloads:
+        dispatcher.compile(signature)
+    return dispatcher.overloads[signature].entry_point
 
 
 class FactorUpdate(NamedTuple):
@@ -236,11 +250,14 @@ class FactoredModel:
         self.structure_version = 0  # bumped when a row became known
         self.reweights = 0  # bumped when a known row's published distribution moved
         self.changes = dict.fromkeys(self.transitions, 0)  # per factor: bumped when a row of it in use changed
+        self.n_features = len(hierarchy.features)
         self._step_plan = self._compiled_plan()
         self._events = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)  # count_step's: (component, parent, flags)
         self._new_rows = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)  # and (component, parent, row)
         self._raised_for: tuple[int, ...] = ()  # the node thresholds the raised arrays were built for
         self._arguments_for: tuple[Any, ...] = ()  # what count_step's bundled arguments were built for
+        self._count: Any = None  # count_step as compiled for the bundle _count_for (see compiled_entry)
+        self._count_for: StepArguments | None = None
 
     def _compiled_plan(self) -> tuple[np.ndarray, ...] | None:
         """:func:`count_step`'s plan arrays (per action and component: the factor's table and
@@ -294,9 +311,22 @@ class FactoredModel:
         if self._step_plan is None:
             self._observe_tables(state, action, reward, next_state, terminated)
             return
-        step = (action, np.asarray(state, dtype=np.int64), np.asarray(next_state, dtype=np.int64), float(reward), bool(terminated))
+        try:
+            step = np.array([*state, *next_state], dtype=np.int64)
+        except (TypeError, ValueError):  # not whole numbers, or nested
+            step = None
+        if step is None or step.shape != (2 * self.n_features,):  # count_step reads the first half as the state
+            raise ValueError(
+                f"a transition's state and next state need {self.n_features} feature values each "
+                f"({', '.join(self.hierarchy.feature_names)}), got {state!r} and {next_state!r}"
+            )
+        action, reward, terminated = int(action), float(reward), bool(terminated)
         for _ in range(self.MAX_STEP_ATTEMPTS):
-            n, n_new = count_bundled_step(*step, self._step_arguments())
+            bundle = self._step_arguments()
+            if self._count_for is not bundle:  # count_step compiled for this bundle's type, called as it is
+                self._count = compiled_entry(count_step, action, step, reward, terminated, bundle)
+                self._count_for = bundle
+            n, n_new = self._count(action, step, reward, terminated, bundle)
             if n >= 0:
                 break
             if n == NEEDS_ROOM:  # the step sees more new parent values than the stores have rows
@@ -323,6 +353,7 @@ class FactoredModel:
         state = self.__dict__.copy()
         state.pop("_arguments", None)
         state["_arguments_for"] = ()
+        state["_count"] = state["_count_for"] = None
         return state
 
     def _step_arguments(self) -> StepArguments:
@@ -611,6 +642,7 @@ class NodeModel:
         self.tol = tol
         self.features = h.node_features(name)
         self.actions = np.array(h.effective_actions(name), dtype=np.int64)
+        self._action_ids = self.actions.tolist()  # what act returns: Python ints, read without numpy
         self.action_slot = {int(a): j for j, a in enumerate(self.actions)}
         nvec = h.nvec
         self.n_states = h.domain_size(self.features)
@@ -982,7 +1014,8 @@ class NodeModel:
             if self._work is None:
                 self._work = (np.empty(self.n_states, dtype=np.int64), np.zeros(self.n_states, dtype=np.bool_))
             kernel = planning.NodeKernel(self.task_model(), self.links, self.values, self.reach, *self._work)
-            k = self._kernel_of = (self.nxt, self.prob, self.reward, self.known, self.values, self.reach, self.links, kernel)
+            greedy = compiled_entry(planning.kernel_greedy_action, kernel, 0)  # act's call: a kernel and an int
+            k = self._kernel_of = (self.nxt, self.prob, self.reward, self.known, self.values, self.reach, self.links, kernel, greedy)
         return k[7]
 
     def __getstate__(self) -> dict[str, Any]:
@@ -1047,8 +1080,8 @@ class NodeModel:
         (Algorithm 1, lines 22-24: the learner's path)."""
         if self._has_dirty:
             self.plan()
-        j = planning.kernel_greedy_action(self._kernel(), self.state_index(state))
-        return int(self.actions[j])
+        kernel = self._kernel()
+        return self._action_ids[self._kernel_of[8](kernel, self.state_index(state))]  # kernel_greedy_action, compiled for the kernel
 
     def planned(self) -> NodeModel:
         """This node with its values up to date with the counts, without re-planning it:

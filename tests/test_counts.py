@@ -58,6 +58,38 @@ def test_compiled_step_counts_as_table_by_table(hierarchy, seed, stochastic, m):
     np.testing.assert_array_equal(nodes[0].pending_rows(), nodes[1].pending_rows())
 
 
+def test_compiled_step_takes_states_of_any_integer_form_and_refuses_a_wrong_length():
+    """count_step is called without numba's dispatcher (as compiled for int64 vectors): states
+    given as lists, int32 arrays or strided views count exactly as lists do, and a state or next
+    state of the wrong length is refused by name with nothing counted (the kernel would read the
+    next state's values as the state's)."""
+    from sb3_csrl.hierarchy import Hierarchy, Task
+
+    hierarchy = Hierarchy(
+        features={"f0": 3, "f1": 3}, actions=["a0", "a1"],
+        nodes=[Task("T", ["f0", "f1"], ["a0", "a1"], goal={"f0": 2})], root=["T"],
+    )
+    mdp = FactoredMDP.random(hierarchy, 3, True)
+    lists, arrays = FactoredModel(hierarchy, 1), FactoredModel(hierarchy, 1)
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        state = [int(rng.integers(n)) for n in hierarchy.nvec]
+        a = int(rng.integers(hierarchy.n_actions))
+        outcomes = mdp.outcomes(state, a)
+        next_state = list(outcomes[rng.choice(len(outcomes), p=[p for _, p, _ in outcomes])][0])
+        reward = mdp.reward_of(state, a)
+        lists.observe(state, a, reward, next_state, False)
+        strided = np.array([[v, -1] for v in next_state], dtype=np.int64)[:, 0]  # a view with stride 2
+        arrays.observe(np.array(state, dtype=np.int32), np.int64(a), np.float32(reward), strided, np.bool_(False))
+    a, b = lists.state_dict(), arrays.state_dict()
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    for state, next_state in (([0], [0, 1]), ([0, 1], [0, 1, 2]), ([[0, 1]], [0, 1])):
+        with pytest.raises(ValueError, match=r"need 2 feature values each \(f0, f1\)"):
+            lists.observe(state, 0, 0.0, next_state, False)
+    after = lists.state_dict()
+    assert all(np.array_equal(a[k], after[k]) for k in a)
+
+
 @settings(max_examples=25, deadline=None)
 @given(hierarchies(), st.integers(0, 2**16), st.booleans(), st.integers(1, 2))
 def test_compiled_product_is_the_numpy_product(hierarchy, seed, stochastic, m):
