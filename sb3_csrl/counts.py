@@ -769,7 +769,7 @@ def count_step(action, step, reward, terminated, bundle):
     return n_events, n_new
 
 
-# -- count_step's arguments, bundled once: a compiled call's cost grows with its arguments ---------
+# -- a compiled call's arguments, bundled once: a call's cost grows with its arguments --------------
 
 
 @structref.register
@@ -781,10 +781,13 @@ class StepArgumentsType(types.StructRef):
 
 
 class StepArguments(structref.StructRefProxy):
-    """:func:`count_step`'s arguments after the step's own four (the plan, the thresholds and
-    the stores' arrays), held in one compiled object: a call with one such argument costs
-    about a fifth of one with the fifty (numba checks the type of each argument of every
-    call). Built again whenever a store replaces an array or a threshold is raised."""
+    """The fixed arguments of a compiled call, held in one compiled object (a tuple): those
+    of :func:`count_step` after the step's own four (the plan, the thresholds and the stores'
+    arrays), those of a node's assembly after its rows' own (:func:`sb3_csrl.model.assemble_and_relink`).
+    numba checks the type of each argument of every call from Python: one such object costs
+    a fraction of the fifty arrays. Built again whenever one of its arrays is replaced (a
+    store grew) or a threshold is raised. (The name stays that of its first use: numba's
+    cache of compiled functions names the type, and a cache written before would not load.)"""
 
     def __new__(cls, arguments: tuple[Any, ...]) -> StepArguments:
         return _new_step_arguments(arguments)

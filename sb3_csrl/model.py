@@ -55,6 +55,7 @@ MAX_NODE_STATES = 20_000_000
 
 
 _NO_RAISED = (np.zeros((1, 1), dtype=np.int64), np.zeros(1, dtype=np.int64))
+_ALL_BACKUPS = np.int64(1) << 60  # value iteration's budget of backups: no limit
 
 
 def compiled_entry(dispatcher: Any, *args: Any) -> Any:
@@ -68,6 +69,17 @@ def compiled_entry(dispatcher: Any, *args: Any) -> Any:
     if signature not in dispatcher.overloads:
         dispatcher.compile(signature)
     return dispatcher.overloads[signature].entry_point
+
+
+_INT64 = np.dtype(np.int64)
+
+
+def index_vector(values: np.ndarray) -> np.ndarray:
+    """``values`` as a C-contiguous int64 vector (itself when it is one already): the state
+    arrays the kernels called through :func:`compiled_entry` are compiled for."""
+    if values.dtype is _INT64 and values.ndim == 1 and values.flags.c_contiguous:
+        return values
+    return np.ascontiguousarray(values, dtype=np.int64).reshape(-1)
 
 
 class FactorUpdate(NamedTuple):
@@ -184,6 +196,29 @@ def assemble_rows(
     return changes
 
 
+
+@njit(cache=True)
+def assemble_and_relink(kernel, bundle, states, j, m_local):
+    """Algorithm 1, line 22, for the rows ``(states, j)`` of a node in one compiled call:
+    :func:`assemble_rows` with the node's fixed arguments from ``bundle`` (an
+    :class:`~sb3_csrl.counts.StepArguments`, see :meth:`NodeModel._assembly_arguments`) into the
+    arrays of ``kernel`` (its :class:`~sb3_csrl.planning.NodeKernel`), then the rows'
+    predecessor links (:func:`sb3_csrl.planning.relink`). Returns what ``assemble_rows`` returns
+    (below 0: nothing written, nor relinked)."""
+    (
+        learned_termination, uses, stack, offsets, offset_start, table_t, table_start, t_index, t_total, t_values, t_probs, t_width,
+        reward_use, r_start, r_index, r_total, r_mean, r_outcomes, r_published, r_outcome_prob, r_done,
+    ) = bundle.arguments
+    model = kernel.model
+    changes = assemble_rows(
+        states, j, m_local, learned_termination, uses, stack, offsets, offset_start, table_t, table_start, t_index, t_total, t_values,
+        t_probs, t_width, reward_use[j], r_start[j], r_index, r_total, r_mean, r_outcomes, r_published, r_outcome_prob, r_done,
+        model.nxt, model.prob, model.reward, model.known,
+    )
+    if changes >= 0:
+        planning.relink(model, kernel.links, states, j)
+    return changes
+
 class FactoredModel:
     """All transition and reward counts of a hierarchy, updated from real transitions.
 
@@ -251,6 +286,8 @@ class FactoredModel:
         self.reweights = 0  # bumped when a known row's published distribution moved
         self.changes = dict.fromkeys(self.transitions, 0)  # per factor: bumped when a row of it in use changed
         self.n_features = len(hierarchy.features)
+        self._parent_action_pairs = max(1, hierarchy.n_parent_action_pairs())  # known_fraction's denominator (the logger's, every few episodes)
+        self._step_shape = (2 * self.n_features,)  # a state and a next state, as count_step takes them
         self._step_plan = self._compiled_plan()
         self._events = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)  # count_step's: (component, parent, flags)
         self._new_rows = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)  # and (component, parent, row)
@@ -315,7 +352,7 @@ class FactoredModel:
             step = np.array([*state, *next_state], dtype=np.int64)
         except (TypeError, ValueError):  # not whole numbers, or nested
             step = None
-        if step is None or step.shape != (2 * self.n_features,):  # count_step reads the first half as the state
+        if step is None or step.shape != self._step_shape:  # count_step reads the first half as the state
             raise ValueError(
                 f"a transition's state and next state need {self.n_features} feature values each "
                 f"({', '.join(self.hierarchy.feature_names)}), got {state!r} and {next_state!r}"
@@ -491,7 +528,7 @@ class FactoredModel:
         """Fraction of parent-action pairs (the sample-complexity term) that are known (a
         known bucket of an accepted parent subset counts for every parent value it pools)."""
         known = sum(s.table.n_known * (self.transitions[key].domain // s.table.domain) for key, s in self.sources.items())
-        return known / max(1, self.hierarchy.n_parent_action_pairs())
+        return known / self._parent_action_pairs
 
     def parents_pruned(self) -> int:
         """Candidate parent features (Theorem 1's) that the accepted subsets leave out, summed over factors."""
@@ -678,6 +715,9 @@ class NodeModel:
         self._tables_for = -1  # the model's sources_version the kernel's table arrays were read for
         self._work: tuple[np.ndarray, np.ndarray] | None = None  # value iteration's buffers, kept (see _kernel)
         self._kernel_of: tuple[Any, ...] | None = None  # the arrays the compiled kernel holds, and it (see _kernel)
+        self._assembly: StepArguments | None = None  # assemble_and_relink's fixed arguments (see _assembly_arguments)
+        self._assembly_for: tuple[int, int, int] | None = None
+        self._assembler: tuple[Any, ...] | None = None  # (kernel, bundle, assemble_and_relink compiled for them)
         del digits
         S, A = self.n_states, len(self.actions)
         self.nxt = np.zeros((S, A, 1), dtype=np.int32)  # state indices: below MAX_NODE_STATES
@@ -920,27 +960,43 @@ class NodeModel:
             self._tables_for = self.model.sources_version
         return self._tables
 
+    def _assembly_arguments(self) -> StepArguments | None:
+        """:func:`assemble_and_relink`'s fixed arguments (the node's parent indexes and offsets,
+        the tables in use, the stores' arrays), in one compiled bundle, built again when a
+        store replaced an array or planning reads other tables; ``None`` where
+        :meth:`_kernel_tables` is (the numpy assembly)."""
+        ts, rs = self.model.transition_store, self.model.reward_store
+        stamp = (ts.generation, rs.generation, self.model.sources_version)
+        if stamp != self._assembly_for:
+            tables = self._kernel_tables()
+            self._assembly = None if tables is None else StepArguments((
+                self.learned_termination, self._stack_use, self._stack, self._offsets, self._offset_start, tables[0], tables[1],
+                ts.index, ts.total, ts.values, ts.probs, ts.width, self._reward_use,
+                np.array([self.model.rewards[a].index_start for a in self._action_ids], dtype=np.int64),
+                rs.index, rs.total, rs.mean_reward, rs.outcomes, rs.outcome_published, rs.outcome_prob, rs.done_prob,
+            ))
+            self._assembly_for = stamp
+        return self._assembly
+
     def _assemble(self, j: int, states: np.ndarray) -> None:
         """Recompute the rows (states, action j) from the counts: Theorem 1's product (compiled,
         :func:`assemble_rows`, where every factor reads its own table), then relink them."""
-        tables = self._kernel_tables()
-        if tables is None:
+        bundle = self._assembly_arguments()
+        if bundle is None:
             self._assemble_arrays(j, states)
-        else:
-            a = int(self.actions[j])
-            rewards, ts, rs = self.model.rewards[a], self.model.transition_store, self.model.reward_store
-            while True:
-                changes = assemble_rows(
-                    states, j, self.m_local, self.learned_termination, self._stack_use, self._stack, self._offsets, self._offset_start,
-                    tables[0], tables[1], ts.index, ts.total, ts.values, ts.probs, ts.width, int(self._reward_use[j]), rewards.index_start,
-                    rs.index, rs.total, rs.mean_reward, rs.outcomes, rs.outcome_published, rs.outcome_prob, rs.done_prob,
-                    self.nxt, self.prob, self.reward, self.known,
-                )
-                if changes >= 0:
-                    break
-                self._widen(-changes)
-            self.known_changes += changes
-        planning.kernel_relink(self._kernel(), states, j)
+            planning.kernel_relink(self._kernel(), states, j)
+            return
+        states = index_vector(states)
+        while True:
+            kernel = self._kernel()
+            held = self._assembler
+            if held is None or held[0] is not kernel or held[1] is not bundle:  # compiled for these objects' types, called as it is
+                self._assembler = (kernel, bundle, compiled_entry(assemble_and_relink, kernel, bundle, states, j, self.m_local))
+            changes = self._assembler[2](kernel, bundle, states, j, self.m_local)
+            if changes >= 0:
+                break
+            self._widen(-changes)
+        self.known_changes += changes
 
     def _assemble_arrays(self, j: int, states: np.ndarray) -> None:
         """:meth:`_assemble` in numpy, for any source of counts (a parent subset's too)."""
@@ -1015,14 +1071,17 @@ class NodeModel:
                 self._work = (np.empty(self.n_states, dtype=np.int64), np.zeros(self.n_states, dtype=np.bool_))
             kernel = planning.NodeKernel(self.task_model(), self.links, self.values, self.reach, *self._work)
             greedy = compiled_entry(planning.kernel_greedy_action, kernel, 0)  # act's call: a kernel and an int
-            k = self._kernel_of = (self.nxt, self.prob, self.reward, self.known, self.values, self.reach, self.links, kernel, greedy)
+            propagate = compiled_entry(planning.kernel_propagate, kernel, self._work[0], self.tol, _ALL_BACKUPS)  # _solve's
+            k = self._kernel_of = (
+                self.nxt, self.prob, self.reward, self.known, self.values, self.reach, self.links, kernel, greedy, propagate,
+            )
         return k[7]
 
     def __getstate__(self) -> dict[str, Any]:
         """A copy or a pickle leaves the compiled kernel out (numba's objects neither pickle nor
         copy); the copy builds its own at its first plan."""
         state = self.__dict__.copy()
-        state["_kernel_of"] = None
+        state["_kernel_of"] = state["_assembly"] = state["_assembly_for"] = state["_assembler"] = None
         return state
 
     def _reset_links(self) -> None:
@@ -1046,7 +1105,7 @@ class NodeModel:
         self._has_dirty = False
         self._planned_copy = None
         if seeds:
-            self._solve(np.concatenate(seeds))
+            self._solve(seeds[0] if len(seeds) == 1 else np.concatenate(seeds))
         self.replans += 1
         self.version += 1
         self.planning_time += time.perf_counter() - start
@@ -1073,7 +1132,8 @@ class NodeModel:
         self.rebuild()
 
     def _solve(self, seeds: np.ndarray) -> None:
-        self.backups += planning.kernel_propagate(self._kernel(), seeds, self.tol, np.int64(1) << 60)
+        kernel = self._kernel()
+        self.backups += self._kernel_of[9](kernel, index_vector(seeds), self.tol, _ALL_BACKUPS)  # kernel_propagate
 
     def act(self, state: Sequence[int]) -> int:
         """Greedy primitive action of this node at a full feature vector, planning first

@@ -157,6 +157,10 @@ def _plan_kept_and_fresh(hierarchy, seed: int, m: int) -> list[NodeModel]:
             self._kernel_of = None
             return super()._kernel()
 
+        def _assembly_arguments(self):
+            self._assembly_for = None
+            return super()._assembly_arguments()
+
     mdp = FactoredMDP.random(hierarchy, seed, True)
     kept, fresh = FactoredModel(hierarchy, m), FreshModel(hierarchy, m)
     nodes = [NodeModel(kept, "root", gamma=0.9, v_max=10.0), FreshNode(fresh, "root", gamma=0.9, v_max=10.0)]
@@ -178,7 +182,7 @@ def _plan_kept_and_fresh(hierarchy, seed: int, m: int) -> list[NodeModel]:
 @given(hierarchies(), st.integers(0, 2**16), st.integers(1, 2))
 def test_kept_compiled_bundles_plan_as_fresh_ones(hierarchy, seed, m):
     """The compiled bundles a model and its nodes keep between steps (the stores' arrays for
-    counting, a node's arrays for planning) are rebuilt whenever an array is replaced: a store
+    counting and for a node's assembly, a node's arrays for planning) are rebuilt whenever an array is replaced: a store
     growing, a stochastic factor widening a node, a planned view's copies. Planning with them
     kept gives every value, reach and row exactly as building them afresh at every call."""
     _plan_kept_and_fresh(hierarchy, seed, m)
