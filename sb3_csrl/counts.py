@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numba
 import numpy as np
 from numba import njit, types
 from numba.experimental import structref
@@ -790,6 +791,10 @@ class StepArguments(structref.StructRefProxy):
     cache of compiled functions names the type, and a cache written before would not load.)"""
 
     def __new__(cls, arguments: tuple[Any, ...]) -> StepArguments:
+        if numba.config.DISABLE_JIT:  # NUMBA_DISABLE_JIT=1: the kernels run as Python and read a plain attribute
+            bundle = object.__new__(cls)
+            bundle.__dict__["arguments"] = arguments
+            return bundle
         return _new_step_arguments(arguments)
 
 

@@ -64,7 +64,10 @@ def compiled_entry(dispatcher: Any, *args: Any) -> Any:
     every argument of every call, and typing a compiled object (a bundle) costs more than the
     learner's small kernels do; the compiled function itself checks nothing, so its caller
     gives arguments of exactly these types on every call (ints, floats, bools, C-contiguous
-    arrays of the same dtype and dimensions, the same kind of bundle)."""
+    arrays of the same dtype and dimensions, the same kind of bundle). Under
+    ``NUMBA_DISABLE_JIT=1`` (no compiled functions) it is the Python function itself."""
+    if not hasattr(dispatcher, "overloads"):
+        return dispatcher
     signature = tuple(numba.typeof(a) for a in args)
     if signature not in dispatcher.overloads:
         dispatcher.compile(signature)

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from numba import njit, types
 from numba.experimental import structref
@@ -270,6 +271,10 @@ class NodeKernel(structref.StructRefProxy):
     from Python, and one such object costs a fraction of the twenty arrays inside it."""
 
     def __new__(cls, model: TaskModel, links: Predecessors, values: np.ndarray, reach: np.ndarray, queue: np.ndarray, queued: np.ndarray) -> NodeKernel:
+        if numba.config.DISABLE_JIT:  # NUMBA_DISABLE_JIT=1: the kernels run as Python and read plain attributes
+            kernel = object.__new__(cls)
+            kernel.__dict__.update(model=model, links=links, values=values, reach=reach, queue=queue, queued=queued)
+            return kernel
         return _new_node_kernel(model, links, values, reach, queue, queued)
 
 

@@ -224,3 +224,33 @@ def test_a_count_kernel_that_never_sees_the_stores_grow_fails_loudly_and_counts_
     after = model.state_dict()
     assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
     assert "action" in str(failed.value)
+
+
+def test_numba_disabled_learns_what_the_compiled_kernels_learn():
+    """Under ``NUMBA_DISABLE_JIT=1`` (numba's debugging switch) the kernels run as Python and
+    their bundles are plain objects: the same learning, count for count."""
+    import hashlib
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import hashlib, numpy as np\n"
+        "from sb3_csrl import CSRL\n"
+        "m = CSRL('CSRL/PickupPlace-v0', seed=3).learn(1500)\n"
+        "h = hashlib.sha256()\n"
+        "for k, v in sorted(m.core.model.state_dict().items()):\n"
+        "    h.update(k.encode()); h.update(np.ascontiguousarray(v).tobytes())\n"
+        "print(h.hexdigest(), m._episode_num)\n"
+    )
+    env = {**os.environ, "NUMBA_DISABLE_JIT": "1"}
+    done = subprocess.run([sys.executable, "-W", "ignore", "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    from sb3_csrl import CSRL
+
+    model = CSRL("CSRL/PickupPlace-v0", seed=3).learn(1500)
+    h = hashlib.sha256()
+    for k, v in sorted(model.core.model.state_dict().items()):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(v).tobytes())
+    assert done.stdout.split() == [h.hexdigest(), str(model._episode_num)]
