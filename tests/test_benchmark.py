@@ -401,9 +401,22 @@ def test_speed_command_prints_the_ratio_and_fails_above_max_ratio(capsys):
 
     assert speed.main(["--steps", "400", "--seeds", "1", "--max-ratio", "1000"]) == 0
     out = capsys.readouterr().out
-    assert "median ratio" in out and "floor us/step" in out and "loop us/step" in out and "own us/step" in out
+    assert "median ratio" in out and "floor us/step" in out and "loop us/step" in out and "loop* us/step" in out and "own us/step" in out
     assert speed.main(["--steps", "400", "--seeds", "1", "--max-ratio", "0.001"]) == 1  # no learner is that fast
     assert "above --max-ratio" in capsys.readouterr().out
+
+
+def test_speed_command_s_loop_star_replays_csrl_s_own_episodes():
+    """``loop*`` takes the actions CSRL took (recorded in an untimed run of the same seed): the
+    learner that learns nothing walks the same episodes, so ``own`` leaves their resets out."""
+    from sb3_csrl import CSRL
+    from sb3_csrl.benchmark import speed
+
+    taken = speed.csrl_actions("CSRL/PickupPlace-v0", 10_000, 1)
+    model = CSRL("CSRL/PickupPlace-v0", seed=1).learn(10_000)
+    assert len(taken) == 10_000
+    random_episodes = speed.loop_per_step("CSRL/PickupPlace-v0", 10_000, 1)[1]
+    assert speed.loop_per_step("CSRL/PickupPlace-v0", 10_000, 1, taken)[1] == model._episode_num > 2 * random_episodes
 
 
 def test_a_run_freezes_only_what_outlives_the_runs_before_it(monkeypatch):

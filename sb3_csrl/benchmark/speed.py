@@ -6,9 +6,12 @@ For each seed, in one process, alternating: the CPU time of ``steps`` random act
 SB3's ``make_vec_env`` (the floor: what any SB3 algorithm pays to step the env) and of
 ``CSRL(env, seed).learn(steps)``. Prints microseconds per step and their ratio. The ratio
 is the figure to compare across commits and machines; absolute times vary with the load.
-Beside them, the same ``learn`` loop around a learner that acts at random and learns nothing
-(``loop``): SB3's loop, the VecEnv and the checks of each observation and reward, without
-CSRL; ``own`` is CSRL's ``learn`` less that loop, the cost of acting, counting and planning.
+Beside them, the same ``learn`` loop around a learner that learns nothing and takes a fixed
+draw of actions (``loop``: random ones; ``loop*``: CSRL's own, recorded in an untimed run of
+the same seed, so with CSRL's many more episodes and their resets): SB3's loop, the VecEnv and
+the checks of each observation and reward, without CSRL. ``own`` is CSRL's ``learn`` less
+``loop*``: the cost of acting, counting and planning, and what interleaving them with the
+env's steps costs the loop.
 A short run first compiles the kernels (numba caches them per checkout), so that no row
 pays for compiling. With ``--max-ratio`` the command fails (exit 1) when the median ratio is
 above it: CI's guard against a slowdown nobody measured (``make bench-speed-check``).
@@ -48,20 +51,41 @@ def learn_per_step(env_id: str, steps: int, seed: int) -> tuple[float, int]:
     return (time.process_time() - start) / steps, model._episode_num
 
 
-def loop_per_step(env_id: str, steps: int, seed: int) -> float:
-    """CPU seconds per step of CSRL's ``learn`` loop around a learner that acts at random
-    (a fixed draw of actions) and learns nothing: what the loop costs without CSRL."""
+def csrl_actions(env_id: str, steps: int, seed: int) -> list[int]:
+    """The actions ``CSRL(env_id, seed).learn(steps)`` takes (an untimed run)."""
     from sb3_csrl import CSRL
 
     model = CSRL(env_id, seed=seed)
-    actions = iter(np.random.default_rng(seed).integers(model.action_space.n, size=steps + 1).tolist())
+    taken: list[int] = []
+    act_all = model.core.act_all
+
+    def recorded(states, envs=None):
+        actions = act_all(states, envs)
+        taken.extend(actions)
+        return actions
+
+    model.core.act_all = recorded  # on this instance alone
+    model.learn(steps)
+    return taken
+
+
+def loop_per_step(env_id: str, steps: int, seed: int, actions: list[int] | None = None) -> tuple[float, int]:
+    """(CPU seconds per step of CSRL's ``learn`` loop around a learner that learns nothing and
+    takes ``actions`` (default: a random draw), episodes it finished): what the loop costs
+    without CSRL."""
+    from sb3_csrl import CSRL
+
+    model = CSRL(env_id, seed=seed)
+    if actions is None:
+        actions = np.random.default_rng(seed).integers(model.action_space.n, size=steps).tolist()
+    actions = iter([*actions, 0])
     core = model.core  # its acting and learning replaced on this instance alone
     core.act_all = lambda states, envs=None: [next(actions) for _ in states]
     core.observe = lambda *args, **kwargs: None
     core.acting_state = lambda: None
     start = time.process_time()
     model.learn(steps)
-    return (time.process_time() - start) / steps
+    return (time.process_time() - start) / steps, model._episode_num
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,16 +98,21 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     learn_per_step(args.env, 2_000, 0)  # compile the kernels (cached per checkout) before anything is timed
     print(f"{args.env}, {args.steps} steps per row, CPU time")
-    print(f"  {'seed':>4} {'floor us/step':>14} {'loop us/step':>13} {'CSRL us/step':>13} {'ratio':>6} {'own us/step':>12} {'episodes':>9}")
+    print(
+        f"  {'seed':>4} {'floor us/step':>14} {'loop us/step':>13} {'loop* us/step':>14} {'CSRL us/step':>13} {'ratio':>6} "
+        f"{'own us/step':>12} {'episodes':>9}"
+    )
     ratios = []
     for seed in (int(s) for s in args.seeds.split(",")):
+        taken = csrl_actions(args.env, args.steps, seed)
         floor = floor_per_step(args.env, args.steps, seed)
-        loop = loop_per_step(args.env, args.steps, seed)
+        loop = loop_per_step(args.env, args.steps, seed)[0]
+        loop_csrl = loop_per_step(args.env, args.steps, seed, taken)[0]
         learn, episodes = learn_per_step(args.env, args.steps, seed)
         ratios.append(learn / floor)
         print(
-            f"  {seed:>4} {floor * 1e6:>14.1f} {loop * 1e6:>13.1f} {learn * 1e6:>13.1f} {learn / floor:>6.2f} "
-            f"{(learn - loop) * 1e6:>12.1f} {episodes:>9}", flush=True,
+            f"  {seed:>4} {floor * 1e6:>14.1f} {loop * 1e6:>13.1f} {loop_csrl * 1e6:>14.1f} {learn * 1e6:>13.1f} {learn / floor:>6.2f} "
+            f"{(learn - loop_csrl) * 1e6:>12.1f} {episodes:>9}", flush=True,
         )
     median = float(np.median(ratios))
     print(f"  median ratio {median:.2f}")
