@@ -199,7 +199,6 @@ def assemble_rows(
     return changes
 
 
-
 @njit(cache=True)
 def assemble_and_relink(kernel, bundle, states, j, m_local):
     """Algorithm 1, line 22, for the rows ``(states, j)`` of a node in one compiled call:
@@ -221,6 +220,7 @@ def assemble_and_relink(kernel, bundle, states, j, m_local):
     if changes >= 0:
         planning.relink(model, kernel.links, states, j)
     return changes
+
 
 class FactoredModel:
     """All transition and reward counts of a hierarchy, updated from real transitions.
@@ -291,6 +291,7 @@ class FactoredModel:
         self.n_features = len(hierarchy.features)
         self._parent_action_pairs = max(1, hierarchy.n_parent_action_pairs())  # known_fraction's denominator (the logger's, every few episodes)
         self._step_shape = (2 * self.n_features,)  # a state and a next state, as count_step takes them
+        self._n_actions = hierarchy.n_actions
         self._step_plan = self._compiled_plan()
         self._events = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)  # count_step's: (component, parent, flags)
         self._new_rows = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)  # and (component, parent, row)
@@ -361,6 +362,8 @@ class FactoredModel:
                 f"({', '.join(self.hierarchy.feature_names)}), got {state!r} and {next_state!r}"
             )
         action, reward, terminated = int(action), float(reward), bool(terminated)
+        if not 0 <= action < self._n_actions:  # count_step indexes its plan by it, unchecked
+            raise ValueError(f"action {action} is none of the {self.hierarchy.n_actions} actions {self.hierarchy.actions}")
         for _ in range(self.MAX_STEP_ATTEMPTS):
             bundle = self._step_arguments()
             if self._count_for is not bundle:  # count_step compiled for this bundle's type, called as it is

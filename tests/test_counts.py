@@ -61,8 +61,8 @@ def test_compiled_step_counts_as_table_by_table(hierarchy, seed, stochastic, m):
 def test_compiled_step_takes_states_of_any_integer_form_and_refuses_a_wrong_length():
     """count_step is called without numba's dispatcher (as compiled for int64 vectors): states
     given as lists, int32 arrays or strided views count exactly as lists do, and a state or next
-    state of the wrong length is refused by name with nothing counted (the kernel would read the
-    next state's values as the state's)."""
+    state of the wrong length, or an action out of range, is refused by name with nothing counted
+    (the kernel would read the next state's values as the state's, or another action's plan)."""
     from sb3_csrl.hierarchy import Hierarchy, Task
 
     hierarchy = Hierarchy(
@@ -86,6 +86,9 @@ def test_compiled_step_takes_states_of_any_integer_form_and_refuses_a_wrong_leng
     for state, next_state in (([0], [0, 1]), ([0, 1], [0, 1, 2]), ([[0, 1]], [0, 1])):
         with pytest.raises(ValueError, match=r"need 2 feature values each \(f0, f1\)"):
             lists.observe(state, 0, 0.0, next_state, False)
+    for action in (-1, 2):
+        with pytest.raises(ValueError, match=rf"action {action} is none of the 2 actions \['a0', 'a1'\]"):
+            lists.observe([0, 1], action, 0.0, [0, 1], False)
     after = lists.state_dict()
     assert all(np.array_equal(a[k], after[k]) for k in a)
 
