@@ -123,89 +123,88 @@ def claim_slot(values, row, value, used, t, width):
 
 
 @njit(cache=True, inline="always")
-def count_transition(t, row, value, m, delta, total, values, counts, probs, known, n_known, width, scratch) -> int:
+def count_transition(t, row, value, m, delta, arrays) -> int:
     """Count one transition of table ``t`` from its row ``row`` to next value ``value``
     (Algorithm 1, lines 26-27). Returns ``NO_SLOT`` (nothing counted) when the row has no
     free slot for a new value, else flags: ``CHANGED`` when the published distribution
     changed (the row became known, or moved by more than ``delta`` in L1), ``STRUCTURAL``
-    when the row became known now."""
-    n = total[row]
-    slot, used = find_slot(values, counts, row, value)
-    if slot < 0 and used == counts.shape[1]:
+    when the row became known now. ``arrays``: the store's :class:`TransitionArrays`."""
+    s = arrays  # a TransitionArrays: each array read where it is used
+    n = s.total[row]
+    slot, used = find_slot(s.values, s.counts, row, value)
+    if slot < 0 and used == s.counts.shape[1]:
         return NO_SLOT
     deterministic_so_far = slot == 0 and used == 1
     flags = STRUCTURAL if n + 1 == m else 0
     if slot < 0:
-        slot = claim_slot(values, row, value, used, t, width)
+        slot = claim_slot(s.values, row, value, used, t, s.width)
         used += 1
-    counts[row, slot] += 1
-    total[row] = n + 1
+    s.counts[row, slot] += 1
+    s.total[row] = n + 1
     if n + 1 < m or (deterministic_so_far and n >= m):
         return flags  # still unknown, or a known row that only ever saw this value
     for j in range(used):
-        scratch[j] = counts[row, j] / (n + 1)
-    if not known[row]:
-        known[row] = True
-        n_known[t] += 1
+        s.scratch[j] = s.counts[row, j] / (n + 1)
+    if not s.known[row]:
+        s.known[row] = True
+        s.n_known[t] += 1
     else:
         for j in range(used):
-            scratch[used + j] = abs(scratch[j] - probs[row, j])
-        if pairwise_sum(scratch, used, used) <= delta:
+            s.scratch[used + j] = abs(s.scratch[j] - s.probs[row, j])
+        if pairwise_sum(s.scratch, used, used) <= delta:
             return flags  # the published distribution stands (within delta in L1)
     for j in range(used):
-        probs[row, j] = scratch[j]
+        s.probs[row, j] = s.scratch[j]
     return flags | CHANGED
 
 
 @njit(cache=True, inline="always")
-def count_reward(
-    t, row, reward, terminated, outcome, m, delta, learned_termination, total, known, n_known, width,
-    reward_sum, reward_scale, done_sum, mean_reward, done_prob, outcomes, outcome_n, outcome_done, outcome_prob, outcome_published,
-) -> int:
+def count_reward(t, row, reward, terminated, outcome, m, delta, learned_termination, arrays) -> int:
     """Count one step of reward table ``t`` (an action's) from row ``row`` (a value ``u`` of the
     reward features) that paid ``reward`` and landed on ``outcome`` (their next value), ending
     the episode if ``terminated``. Returns ``NO_SLOT`` (nothing counted) when the row has no
     free slot for a new outcome, else ``CHANGED`` when the published reward or termination
-    changed (``| STRUCTURAL``: the row became known now)."""
-    slot, used = find_slot(outcomes, outcome_n, row, outcome)
-    if slot < 0 and used == outcome_n.shape[1]:
+    changed (``| STRUCTURAL``: the row became known now). ``arrays``: the store's :class:`RewardArrays`."""
+    s = arrays  # a RewardArrays: each array read where it is used
+    slot, used = find_slot(s.outcomes, s.outcome_n, row, outcome)
+    if slot < 0 and used == s.outcome_n.shape[1]:
         return NO_SLOT
-    n = total[row] + 1
-    total[row] = n
-    reward_sum[row] += reward
-    scale = max(reward_scale[row], abs(reward))
-    reward_scale[row] = scale
-    done_sum[row] += terminated
+    n = s.total[row] + 1
+    s.total[row] = n
+    s.reward_sum[row] += reward
+    scale = max(s.reward_scale[row], abs(reward))
+    s.reward_scale[row] = scale
+    s.done_sum[row] += terminated
     if slot < 0:
-        slot = claim_slot(outcomes, row, outcome, used, t, width)
+        slot = claim_slot(s.outcomes, row, outcome, used, t, s.width)
         used += 1
-    outcome_n[row, slot] += 1
-    outcome_done[row, slot] += terminated
+    s.outcome_n[row, slot] += 1
+    s.outcome_done[row, slot] += terminated
     if n < m:
         return 0  # still unknown
-    mean = reward_sum[row] / n
-    marginal = done_sum[row] / n
-    if known[row]:
-        stands = abs(mean - mean_reward[row]) <= delta * scale
+    mean = s.reward_sum[row] / n
+    marginal = s.done_sum[row] / n
+    if s.known[row]:
+        stands = abs(mean - s.mean_reward[row]) <= delta * scale
         if stands and learned_termination:  # else the end is the root goal's: its counts change no plan
-            published_marginal = done_prob[row]
+            published_marginal = s.done_prob[row]
             stands = abs(marginal - published_marginal) <= delta
             for j in range(used):  # an outcome not published from the row uses the row's marginal
-                in_use = outcome_prob[row, j] if outcome_published[row, j] else published_marginal
-                if stands and abs(outcome_done[row, j] / outcome_n[row, j] - in_use) > delta:
+                in_use = s.outcome_prob[row, j] if s.outcome_published[row, j] else published_marginal
+                if stands and abs(s.outcome_done[row, j] / s.outcome_n[row, j] - in_use) > delta:
                     stands = False
         if stands:
             return 0  # the published reward and termination stand
         flags = CHANGED
     else:
-        known[row] = True
-        n_known[t] += 1
+        s.known[row] = True
+        s.n_known[t] += 1
         flags = CHANGED | STRUCTURAL
-    mean_reward[row] = mean
-    done_prob[row] = marginal
+    s.mean_reward[row] = mean
+    s.done_prob[row] = marginal
     for j in range(used):
-        outcome_prob[row, j] = outcome_done[row, j] / outcome_n[row, j]
-        outcome_published[row, j] = True
+        s.outcome_prob[row, j] = s.outcome_done[row, j] / s.outcome_n[row, j]
+        s.outcome_published[row, j] = True
     return flags
 
 
@@ -241,6 +240,7 @@ class CountStore:
         self.width = np.ones(4, dtype=np.int64)  # per table
         self.generation = 0  # bumped whenever an array is replaced (a packing of them is stale)
         self.scratch = np.zeros(2, dtype=np.float64)  # the transition update's two rows of floats
+        self._compiled: tuple[int, type, Any] | None = None  # (generation, class, the arrays as one compiled object)
 
     def add_table(self, domain: int, dense: bool) -> tuple[int, int]:
         """A new table: its id and the start of its dense index (-1 without one)."""
@@ -260,6 +260,20 @@ class CountStore:
             self.generation += 1
         self._index_used = start + domain
         return t, start
+
+    def compiled(self, kind: type) -> Any:
+        """The store's arrays as one compiled object of class ``kind`` (:class:`TransitionArrays`
+        or :class:`RewardArrays`), built again when an array was replaced."""
+        held = self._compiled
+        if held is None or held[0] != self.generation or held[1] is not kind:
+            held = self._compiled = (self.generation, kind, kind(*(getattr(self, name) for name in kind.fields)))
+        return held[2]
+
+    def __getstate__(self) -> dict[str, Any]:
+        """A copy or a pickle leaves the compiled object out (numba's objects neither pickle nor copy)."""
+        state = self.__dict__.copy()
+        state["_compiled"] = None
+        return state
 
     @property
     def n_rows(self) -> int:
@@ -520,9 +534,7 @@ class TransitionCounts(_Rows):
         row = self._row(parent)
         while True:
             s = self.store
-            flags = count_transition(
-                self.t, row, value, self.m, self.replan_delta, s.total, s.values, s.counts, s.probs, s.known, s.n_known, s.width, s.scratch,
-            )
+            flags = count_transition(self.t, row, value, self.m, self.replan_delta, s.compiled(TransitionArrays))
             if flags != NO_SLOT:
                 break
             s.widen(s.slots + 1)
@@ -591,9 +603,7 @@ class RewardCounts(_Rows):
         while True:
             s = self.store
             flags = count_reward(
-                self.t, row, reward, terminated, outcome, self.m, self.replan_delta, self.learned_termination, s.total, s.known, s.n_known,
-                s.width, s.reward_sum, s.reward_scale, s.done_sum, s.mean_reward, s.done_prob, s.outcomes, s.outcome_n, s.outcome_done,
-                s.outcome_prob, s.outcome_published,
+                self.t, row, reward, terminated, outcome, self.m, self.replan_delta, self.learned_termination, s.compiled(RewardArrays),
             )
             if flags != NO_SLOT:
                 return bool(flags & CHANGED)
@@ -687,85 +697,75 @@ def count_step(action, step, reward, terminated, bundle):
     store and calls again.
 
     ``step`` holds the state's feature values, then the next state's; ``bundle`` (a
-    :class:`StepArguments`) the plan, the thresholds and the stores' arrays, unpacked here once.
-    The helpers above are inlined: a compiled call with array arguments acquires and releases
-    every array it is given (two atomic operations each), and those were two thirds of a step's
-    count."""
-    (
-        m, delta, learned_termination, any_raised, events, new_rows,
-        # the step's plan: per (action, component) the factor's table and the parent digits, per component the value digits
-        table_of, parent_feat, parent_stride, parent_n, value_feat, value_stride, value_n, raised,
-        # the transition store
-        index_start, index, used, total, values, counts, probs, known, n_known, width, scratch,
-        # the reward store (table ``action``: each action's reward table)
-        r_feat, r_stride, r_n, r_index_start, r_raised, r_index, r_used, r_total, r_known, r_n_known, r_width,
-        reward_sum, reward_scale, done_sum, mean_reward, done_prob, outcomes, outcome_n, outcome_done, outcome_prob, outcome_published,
-    ) = bundle.arguments
+    :class:`CountArguments`) the plan, the thresholds and the stores' arrays, each field read
+    where it is used. The helpers above are inlined: a compiled call with array arguments
+    acquires and releases every array it is given (two atomic operations each), and those were
+    two thirds of a step's count."""
+    b = bundle  # its fields read where they are used (see CountArguments)
     half = step.shape[0] // 2
     state, next_state = step[:half], step[half:]
-    K = table_of.shape[1]
-    r_parent = _parent_value(state, r_feat[action], r_stride[action], r_n[action])
-    r_outcome = _parent_value(next_state, r_feat[action], r_stride[action], r_n[action])
-    r_row = r_index[r_index_start[action] + r_parent]
-    if r_row == 0 and r_used[0] >= r_total.shape[0]:
+    K = b.table_of.shape[1]
+    r_parent = _parent_value(state, b.r_feat[action], b.r_stride[action], b.r_n[action])
+    r_outcome = _parent_value(next_state, b.r_feat[action], b.r_stride[action], b.r_n[action])
+    r_row = b.r_index[b.r_index_start[action] + r_parent]
+    if r_row == 0 and b.r_used[0] >= b.rewards.total.shape[0]:
         return NEEDS_ROOM, 0
-    if r_row != 0 and not _has_slot(outcomes, outcome_n, r_row, r_outcome):
+    if r_row != 0 and not _has_slot(b.rewards.outcomes, b.rewards.outcome_n, r_row, r_outcome):
         return NEEDS_REWARD_SLOT, 0
     fresh = 0
     for k in range(K):  # check first: a step is counted whole or not at all
-        t = table_of[action, k]
-        row = index[index_start[t] + _parent_value(state, parent_feat[action, k], parent_stride[action, k], parent_n[action, k])]
+        t = b.table_of[action, k]
+        row = b.index[b.index_start[t] + _parent_value(state, b.parent_feat[action, k], b.parent_stride[action, k], b.parent_n[action, k])]
         if row == 0:
             fresh += 1
-        elif not _has_slot(values, counts, row, _parent_value(next_state, value_feat[k], value_stride[k], value_n[k])):
+            continue
+        value = _parent_value(next_state, b.value_feat[k], b.value_stride[k], b.value_n[k])
+        if not _has_slot(b.transitions.values, b.transitions.counts, row, value):
             return NEEDS_SLOT, 0
-    if used[0] + fresh > total.shape[0]:
+    if b.used[0] + fresh > b.transitions.total.shape[0]:
         return NEEDS_ROOM, 0
     n_events = 0
     n_new = 0
     for k in range(K):
-        t = table_of[action, k]
-        parent = _parent_value(state, parent_feat[action, k], parent_stride[action, k], parent_n[action, k])
-        row = index[index_start[t] + parent]
+        t = b.table_of[action, k]
+        parent = _parent_value(state, b.parent_feat[action, k], b.parent_stride[action, k], b.parent_n[action, k])
+        row = b.index[b.index_start[t] + parent]
         if row == 0:  # first sight of this parent value: the next row
-            row = used[0]
-            used[0] += 1
-            index[index_start[t] + parent] = row
-            new_rows[n_new, 0] = k
-            new_rows[n_new, 1] = parent
-            new_rows[n_new, 2] = row
+            row = b.used[0]
+            b.used[0] += 1
+            b.index[b.index_start[t] + parent] = row
+            b.new_rows[n_new, 0] = k
+            b.new_rows[n_new, 1] = parent
+            b.new_rows[n_new, 2] = row
             n_new += 1
-        value = _parent_value(next_state, value_feat[k], value_stride[k], value_n[k])
-        flags = count_transition(t, row, value, m, delta, total, values, counts, probs, known, n_known, width, scratch)
-        if any_raised:
-            for j in range(raised.shape[1]):
-                if raised[t, j] == total[row]:
+        value = _parent_value(next_state, b.value_feat[k], b.value_stride[k], b.value_n[k])
+        flags = count_transition(t, row, value, b.m, b.delta, b.transitions)
+        if b.any_raised:
+            for j in range(b.raised.shape[1]):
+                if b.raised[t, j] == b.transitions.total[row]:
                     flags |= RAISED
         if flags & (CHANGED | RAISED):
-            events[n_events, 0] = k
-            events[n_events, 1] = parent
-            events[n_events, 2] = flags
+            b.events[n_events, 0] = k
+            b.events[n_events, 1] = parent
+            b.events[n_events, 2] = flags
             n_events += 1
     if r_row == 0:
-        r_row = r_used[0]
-        r_used[0] += 1
-        r_index[r_index_start[action] + r_parent] = r_row
-        new_rows[n_new, 0] = -1
-        new_rows[n_new, 1] = r_parent
-        new_rows[n_new, 2] = r_row
+        r_row = b.r_used[0]
+        b.r_used[0] += 1
+        b.r_index[b.r_index_start[action] + r_parent] = r_row
+        b.new_rows[n_new, 0] = -1
+        b.new_rows[n_new, 1] = r_parent
+        b.new_rows[n_new, 2] = r_row
         n_new += 1
-    flags = count_reward(
-        action, r_row, reward, terminated, r_outcome, m, delta, learned_termination, r_total, r_known, r_n_known, r_width,
-        reward_sum, reward_scale, done_sum, mean_reward, done_prob, outcomes, outcome_n, outcome_done, outcome_prob, outcome_published,
-    )
-    if any_raised:
-        for j in range(r_raised.shape[0]):
-            if r_raised[j] == r_total[r_row]:
+    flags = count_reward(action, r_row, reward, terminated, r_outcome, b.m, b.delta, b.learned_termination, b.rewards)
+    if b.any_raised:
+        for j in range(b.r_raised.shape[0]):
+            if b.r_raised[j] == b.rewards.total[r_row]:
                 flags |= RAISED
     if flags & (CHANGED | RAISED):
-        events[n_events, 0] = -1
-        events[n_events, 1] = r_parent
-        events[n_events, 2] = flags
+        b.events[n_events, 0] = -1
+        b.events[n_events, 1] = r_parent
+        b.events[n_events, 2] = flags
         n_events += 1
     return n_events, n_new
 
@@ -773,35 +773,88 @@ def count_step(action, step, reward, terminated, bundle):
 # -- a compiled call's arguments, bundled once: a call's cost grows with its arguments --------------
 
 
-@structref.register
 class StepArgumentsType(types.StructRef):
-    """Numba's type of :class:`StepArguments`."""
+    """The numba type of the tuple bundles that :class:`CountArguments` and
+    :class:`~sb3_csrl.model.AssemblyArguments` replaced, kept only so that numba caches written
+    before still load: numba unpickles a cache index, which names the types of its compiled
+    signatures, before it checks whether the index is stale. Without the class, a stale index
+    raises AttributeError instead of being compiled anew."""
 
-    def preprocess_fields(self, fields):
-        return tuple((name, types.unliteral(t)) for name, t in fields)
+
+def _unliteral_fields(self, fields):
+    return tuple((name, types.unliteral(t)) for name, t in fields)
 
 
-class StepArguments(structref.StructRefProxy):
-    """The fixed arguments of a compiled call, held in one compiled object (a tuple): those
-    of :func:`count_step` after the step's own four (the plan, the thresholds and the stores'
-    arrays), those of a node's assembly after its rows' own (:func:`sb3_csrl.model.assemble_and_relink`).
-    numba checks the type of each argument of every call from Python: one such object costs
-    a fraction of the fifty arrays. Built again whenever one of its arrays is replaced (a
-    store grew) or a threshold is raised. (The name stays that of its first use: numba's
-    cache of compiled functions names the type, and a cache written before would not load.)"""
+def named_bundle(name: str, fields: tuple[str, ...], doc: str, module: str = __name__) -> tuple[type, type]:
+    """A compiled object with the named ``fields`` (a numba structref's proxy class) and its
+    numba type class, both named in ``module`` (numba's cache finds a type by its class's
+    name: assign them there under these names). Kernels read each field where they use it: arrays unpacked at a kernel's top stay
+    referenced across its loops and early returns, and numba then keeps their reference
+    counting (two atomic operations per array and call: about half of :func:`count_step`'s
+    time when it read a tuple). ``name(*values)`` builds one, in the order of ``fields``; with
+    ``NUMBA_DISABLE_JIT=1`` a plain object (the kernels run as Python and read attributes)."""
+    type_class = type(f"{name}Type", (types.StructRef,), {
+        "__module__": module, "__qualname__": f"{name}Type", "__doc__": f"Numba's type of :class:`{name}`.",
+        "preprocess_fields": _unliteral_fields,
+    })
+    structref.register(type_class)
 
-    def __new__(cls, arguments: tuple[Any, ...]) -> StepArguments:
-        if numba.config.DISABLE_JIT:  # NUMBA_DISABLE_JIT=1: the kernels run as Python and read a plain attribute
+    def __new__(cls, *values: Any) -> Any:
+        if numba.config.DISABLE_JIT:
             bundle = object.__new__(cls)
-            bundle.__dict__["arguments"] = arguments
+            bundle.__dict__.update(zip(fields, values, strict=True))
             return bundle
-        return _new_step_arguments(arguments)
+        return cls.construct(values)
+
+    proxy = type(name, (structref.StructRefProxy,), {
+        "__module__": module, "__qualname__": name, "__doc__": doc, "__new__": __new__, "fields": fields,
+    })
+    structref.define_constructor(proxy, type_class, list(fields))
+    structref.define_boxing(type_class, proxy)
+    return type_class, proxy
 
 
-structref.define_constructor(StepArguments, StepArgumentsType, ["arguments"])
-structref.define_boxing(StepArgumentsType, StepArguments)
+TransitionArraysType, TransitionArrays = named_bundle(
+    "TransitionArrays", ("total", "values", "counts", "probs", "known", "n_known", "width", "scratch"),
+    """A transition store's arrays, as :func:`count_transition` reads them (:meth:`CountStore.compiled`).""",
+)
+RewardArraysType, RewardArrays = named_bundle(
+    "RewardArrays", (
+        "total", "known", "n_known", "width", "reward_sum", "reward_scale", "done_sum", "mean_reward", "done_prob", "outcomes",
+        "outcome_n", "outcome_done", "outcome_prob", "outcome_published",
+    ),
+    """A reward store's arrays, as :func:`count_reward` reads them (:meth:`CountStore.compiled`).""",
+)
+CountArgumentsType, CountArguments = named_bundle(
+    "CountArguments", (
+        "m", "delta", "learned_termination", "any_raised", "events", "new_rows",
+        # the step's plan: per action and component the factor's table and parent digits, per
+        # component its value digits, the raised thresholds per table
+        "table_of", "parent_feat", "parent_stride", "parent_n", "value_feat", "value_stride", "value_n", "raised",
+        "index_start", "index", "used", "transitions",  # the transition store: its dense index, rows in use, a TransitionArrays
+        "r_feat", "r_stride", "r_n", "r_index_start", "r_raised", "r_index", "r_used", "rewards",  # the same for the rewards
+    ),
+    """:func:`count_step`'s arguments after the step's own four: the plan, the thresholds and
+    the stores' arrays (:meth:`sb3_csrl.model.FactoredModel._step_arguments`), built again
+    whenever one of its arrays is replaced (a store grew) or a threshold is raised.""",
+)
 
 
 @njit(cache=True)
-def _new_step_arguments(arguments):
-    return StepArguments(arguments)
+def _new_transition_arrays(values):
+    return TransitionArrays(*values)
+
+
+@njit(cache=True)
+def _new_reward_arrays(values):
+    return RewardArrays(*values)
+
+
+@njit(cache=True)
+def _new_count_arguments(values):
+    return CountArguments(*values)
+
+
+TransitionArrays.construct = staticmethod(_new_transition_arrays)  # compiled once per checkout (numba's cache)
+RewardArrays.construct = staticmethod(_new_reward_arrays)
+CountArguments.construct = staticmethod(_new_count_arguments)

@@ -70,9 +70,10 @@ class Execution:
     watch_changes: int = 0
     touched: bool = False  # this env's transitions changed rows of its leaf task since the last watch
     steps: int = 0  # this env's transitions, the stuck watch's clock
-    # (state, task): the task's goal was found not to hold in the state (the last observe's next
-    # state, which the next act starts from: its check is not made twice)
-    goal_checked: tuple[Sequence[int], str] | None = None
+    # (state, task, the state's index in the task's node or None): the task's goal was found not to
+    # hold in the state (the last observe's next state, which the next act starts from: neither its
+    # check nor the index is computed twice)
+    goal_checked: tuple[Sequence[int], str, int | None] | None = None
 
     def clear(self) -> None:
         """Forget the running tasks (a new episode starts elsewhere); the watch's clock goes on."""
@@ -192,11 +193,12 @@ class CSRLCore:
             return [self._explore_or_act(node, state) for state in states]
         if len(states) == 1:  # one env: the same steps without the lists
             state, ex = states[0], self.executions[0 if envs is None else envs[0]]
-            return [self._explore_or_act(self._planned_leaf(ex, self._start_tasks(state, ex), state), state)]
+            leaf, index = self._start_tasks(state, ex)
+            return [self._explore_or_act(self._planned_leaf(ex, leaf, state), state, index)]
         executions = [self.executions[i] for i in (range(len(states)) if envs is None else envs)]
         leaves = [self._start_tasks(state, ex) for state, ex in zip(states, executions)]
-        nodes = [self._planned_leaf(ex, leaf, state) for ex, leaf, state in zip(executions, leaves, states)]
-        return [self._explore_or_act(node, state) for node, state in zip(nodes, states)]
+        nodes = [self._planned_leaf(ex, leaf, state) for ex, (leaf, _), state in zip(executions, leaves, states)]
+        return [self._explore_or_act(node, state, index) for node, (_, index), state in zip(nodes, leaves, states)]
 
     def _planned_leaf(self, ex: Execution, leaf: str, state: Sequence[int]) -> NodeModel:
         """The leaf task's node, planned (Algorithm 1, line 22), after its stuck watch in ``ex``."""
@@ -205,11 +207,15 @@ class CSRLCore:
         self._watch_progress(ex, leaf, node, state)
         return node
 
-    def _start_tasks(self, state: Sequence[int], ex: Execution) -> str:
+    def _start_tasks(self, state: Sequence[int], ex: Execution) -> tuple[str, int | None]:
         """End the tasks whose goal holds and select new ones down to a leaf task (Algorithm 1,
-        lines 18-21): the leaf task that acts in ``state``."""
+        lines 18-21): the leaf task that acts in ``state``, and the state's index in its node
+        where the last observe computed it (else ``None``)."""
         checked = ex.goal_checked
-        if not (checked is not None and ex.stack and checked[1] == ex.stack[-1] and checked[0] == state):
+        if checked is not None and ex.stack and checked[1] == ex.stack[-1] and checked[0] == state:
+            if checked[2] is not None:  # the running leaf task goes on: observe found its goal not reached here
+                return checked[1], checked[2]
+        else:
             while ex.stack and self._goal_holds(ex.stack[-1], state):
                 self._end_task(ex, state)  # the task reached its goal: its parent selects again
         while not ex.stack or ex.stack[-1] not in self.nodes:
@@ -227,14 +233,14 @@ class CSRLCore:
                 continue
             ex.stack.append(child)
             ex.runs.append(TaskRun(tuple(int(v) for v in state)))
-        return ex.stack[-1]
+        return ex.stack[-1], None
 
-    def _explore_or_act(self, node: NodeModel, state: Sequence[int]) -> int:
-        """The node's greedy action; under epsilon-greedy a random one of its actions with
-        probability ``epsilon``."""
+    def _explore_or_act(self, node: NodeModel, state: Sequence[int], index: int | None = None) -> int:
+        """The node's greedy action (``index``: the state's in the node, if known); under
+        epsilon-greedy a random one of its actions with probability ``epsilon``."""
         if self.exploration == "epsilon_greedy" and self.epsilon > 0.0 and self.rng.random() < self.epsilon:
             return int(self.rng.choice(node.actions))
-        return node.act(state)
+        return node.act(state, index)
 
     def acting_state(self) -> tuple[Any, ...]:
         """What :meth:`act_all` may change besides the running tasks: the generator's state
@@ -332,9 +338,19 @@ class CSRLCore:
         elif self.planning != "global":
             # tasks whose goal the step reached end here, with the transition that reached it
             # (not on the next act: a step that then fails must leave the executions as they were)
-            while ex.stack and self._goal_holds(ex.stack[-1], next_state):
+            index = None
+            while ex.stack:
+                name = ex.stack[-1]
+                node = self.nodes.get(name)
+                if node is not None:  # a leaf task (or one planned as a node): its goal states are terminal there
+                    index = node.state_index(next_state)
+                    if not node.terminal[index]:
+                        break
+                elif not self._goal_holds(name, next_state):
+                    index = None
+                    break
                 self._end_task(ex, next_state)
-            ex.goal_checked = (next_state, ex.stack[-1]) if ex.stack else None
+            ex.goal_checked = (next_state, ex.stack[-1], index) if ex.stack else None
 
     # -- the query path (predict): reads the learner, changes nothing it keeps ------------------
 

@@ -35,8 +35,8 @@ from numba import njit
 
 from sb3_csrl import planning
 from sb3_csrl.counts import (  # noqa: F401  (DENSE_INDEX_LIMIT and check_saved: read through this module too)
-    CHANGED, DENSE_INDEX_LIMIT, NEEDS_ROOM, NEEDS_SLOT, RAISED, STRUCTURAL, CountStore, RewardCounts, StepArguments, TransitionCounts,
-    check_saved, count_step,
+    CHANGED, DENSE_INDEX_LIMIT, NEEDS_ROOM, NEEDS_SLOT, RAISED, STRUCTURAL, CountArguments, CountStore, RewardArrays, RewardCounts,
+    TransitionArrays, TransitionCounts, check_saved, count_step, named_bundle,
 )
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, condition_mask, mixed_radix
@@ -99,22 +99,21 @@ def _digits(nvec: np.ndarray, features: Sequence[int]) -> tuple[tuple[int, int],
 
 
 @njit(cache=True)
-def assemble_rows(
-    states, j, m_local, learned_termination, uses, stack, offsets, offset_start, table_t, table_start,
-    t_index, t_total, t_values, t_probs, t_width, reward_use, r_start, r_index, r_total, r_mean, r_outcomes, r_published, r_outcome_prob,
-    r_done, nxt, prob, reward, known,
-):
+def assemble_rows(states, j, m_local, a, nxt, prob, reward, known):
     """Theorem 1's product for rows ``(states, j)`` of a node, as :meth:`NodeModel._assemble_arrays`
     computes it: per state, the outer product of its components' next values (the component
     order of the node, one slot of each table in turn) with the product of their published
     probabilities, times the probability that the episode goes on where it lands; then the
     non-zero entries first (in that order) and the branching cut to the most any state needs.
     Returns the rows that switched between known and unknown, or ``-width`` (nothing
-    written) when the node's branching must first grow to ``width``."""
-    n, K = states.shape[0], uses.shape[1]
+    written) when the node's branching must first grow to ``width``. ``a``: the node's
+    :class:`AssemblyArguments`, each field read where it is used (see
+    :func:`sb3_csrl.counts.named_bundle`); ``nxt`` to ``known``: the node's model, written."""
+    n, K = states.shape[0], a.uses.shape[1]
+    reward_use, r_start = a.reward_use[j], a.r_start[j]
     combos = 1
     for c in range(K):
-        combos *= t_width[table_t[j, c]]
+        combos *= a.t_width[a.table_t[j, c]]
     cn = np.zeros((n, combos), dtype=np.int64)
     cp = np.zeros((n, combos), dtype=np.float64)
     tn = np.empty(combos, dtype=np.int64)
@@ -124,21 +123,21 @@ def assemble_rows(
     most = 1
     for i in range(n):
         s = states[i]
-        r_row = r_index[r_start + stack[reward_use, s]]
+        r_row = a.r_index[r_start + a.stack[reward_use, s]]
         r_rows[i] = r_row
-        ok = r_total[r_row] >= m_local
+        ok = a.r_total[r_row] >= m_local
         cur = 1
         cn[i, 0] = 0
         cp[i, 0] = 1.0
         for c in range(K):
-            t = table_t[j, c]
-            row = t_index[table_start[j, c] + stack[uses[j, c], s]]
-            ok = ok and t_total[row] >= m_local
-            w = t_width[t]
-            base = offset_start[c]
+            t = a.table_t[j, c]
+            row = a.t_index[a.table_start[j, c] + a.stack[a.uses[j, c], s]]
+            ok = ok and a.t_total[row] >= m_local
+            w = a.t_width[t]
+            base = a.offset_start[c]
             if w == 1:
-                v = offsets[base + t_values[row, 0]]
-                p = t_probs[row, 0]
+                v = a.offsets[base + a.t_values[row, 0]]
+                p = a.t_probs[row, 0]
                 for q in range(cur):
                     cn[i, q] += v
                     cp[i, q] *= p
@@ -148,17 +147,17 @@ def assemble_rows(
                     tp[q] = cp[i, q]
                 for q in range(cur):
                     for b in range(w):
-                        cn[i, q * w + b] = tn[q] + offsets[base + t_values[row, b]]
-                        cp[i, q * w + b] = tp[q] * t_probs[row, b]
+                        cn[i, q * w + b] = tn[q] + a.offsets[base + a.t_values[row, b]]
+                        cp[i, q * w + b] = tp[q] * a.t_probs[row, b]
                 cur *= w
         row_known[i] = ok
-        if learned_termination:  # a next state that ends the episode is worth 0: drop its mass
+        if a.learned_termination:  # a next state that ends the episode is worth 0: drop its mass
             for q in range(combos):
-                landed = stack[reward_use, cn[i, q]]
-                end = r_done[r_row]
-                for b in range(r_outcomes.shape[1]):
-                    if r_published[r_row, b] and r_outcomes[r_row, b] == landed:
-                        end = r_outcome_prob[r_row, b]
+                landed = a.stack[reward_use, cn[i, q]]
+                end = a.r_done[r_row]
+                for b in range(a.r_outcomes.shape[1]):
+                    if a.r_published[r_row, b] and a.r_outcomes[r_row, b] == landed:
+                        end = a.r_outcome_prob[r_row, b]
                         break
                 cp[i, q] = cp[i, q] * (1.0 - end)
         nonzero = 0
@@ -192,7 +191,7 @@ def assemble_rows(
         for q in range(b, nxt.shape[2]):
             nxt[s, j, q] = 0
             prob[s, j, q] = 0.0
-        reward[s, j] = r_mean[r_rows[i]]
+        reward[s, j] = a.r_mean[r_rows[i]]
         if known[s, j] != row_known[i]:
             changes += 1
         known[s, j] = row_known[i]
@@ -202,24 +201,39 @@ def assemble_rows(
 @njit(cache=True)
 def assemble_and_relink(kernel, bundle, states, j, m_local):
     """Algorithm 1, line 22, for the rows ``(states, j)`` of a node in one compiled call:
-    :func:`assemble_rows` with the node's fixed arguments from ``bundle`` (an
-    :class:`~sb3_csrl.counts.StepArguments`, see :meth:`NodeModel._assembly_arguments`) into the
-    arrays of ``kernel`` (its :class:`~sb3_csrl.planning.NodeKernel`), then the rows'
-    predecessor links (:func:`sb3_csrl.planning.relink`). Returns what ``assemble_rows`` returns
-    (below 0: nothing written, nor relinked)."""
-    (
-        learned_termination, uses, stack, offsets, offset_start, table_t, table_start, t_index, t_total, t_values, t_probs, t_width,
-        reward_use, r_start, r_index, r_total, r_mean, r_outcomes, r_published, r_outcome_prob, r_done,
-    ) = bundle.arguments
+    :func:`assemble_rows` with the node's fixed arguments ``bundle`` (its
+    :class:`AssemblyArguments`, see :meth:`NodeModel._assembly_arguments`) into the arrays of
+    ``kernel`` (its :class:`~sb3_csrl.planning.NodeKernel`), then the rows' predecessor links
+    (:func:`sb3_csrl.planning.relink`). Returns what ``assemble_rows`` returns (below 0:
+    nothing written, nor relinked)."""
     model = kernel.model
-    changes = assemble_rows(
-        states, j, m_local, learned_termination, uses, stack, offsets, offset_start, table_t, table_start, t_index, t_total, t_values,
-        t_probs, t_width, reward_use[j], r_start[j], r_index, r_total, r_mean, r_outcomes, r_published, r_outcome_prob, r_done,
-        model.nxt, model.prob, model.reward, model.known,
-    )
+    changes = assemble_rows(states, j, m_local, bundle, model.nxt, model.prob, model.reward, model.known)
     if changes >= 0:
         planning.relink(model, kernel.links, states, j)
     return changes
+
+
+AssemblyArgumentsType, AssemblyArguments = named_bundle(
+    "AssemblyArguments", (
+        "learned_termination",
+        # per local action and component the row of the node's parent values (stack) it reads, the components' offsets
+        "uses", "stack", "offsets", "offset_start",
+        # per local action and component the table in use and its index's start; the transition store's arrays
+        "table_t", "table_start", "t_index", "t_total", "t_values", "t_probs", "t_width",
+        # per local action the row of its reward features' values and its reward table's index start; the reward store's arrays
+        "reward_use", "r_start", "r_index", "r_total", "r_mean", "r_outcomes", "r_published", "r_outcome_prob", "r_done",
+    ),
+    """:func:`assemble_and_relink`'s fixed arguments for one node (:meth:`NodeModel._assembly_arguments`).""",
+    __name__,
+)
+
+
+@njit(cache=True)
+def _new_assembly_arguments(values):
+    return AssemblyArguments(*values)
+
+
+AssemblyArguments.construct = staticmethod(_new_assembly_arguments)  # compiled once per checkout (numba's cache)
 
 
 class FactoredModel:
@@ -283,6 +297,7 @@ class FactoredModel:
         self.sources_version = 0  # bumped when a factor switched to another parent subset
         self.subscribers: list[NodeModel] = []
         self._reward_readers: list[list[NodeModel]] | None = None  # per action: the subscribers that have it
+        self._mark_table: tuple[int, list[Any]] | None = None  # (sources_version, what a step's changes mark: see _marks)
         self.max_threshold = m  # the highest per-node threshold (NodeModel.raise_threshold)
         self.version = 0  # bumped whenever a known row changed
         self.structure_version = 0  # bumped when a row became known
@@ -290,7 +305,7 @@ class FactoredModel:
         self.changes = dict.fromkeys(self.transitions, 0)  # per factor: bumped when a row of it in use changed
         self.n_features = len(hierarchy.features)
         self._parent_action_pairs = max(1, hierarchy.n_parent_action_pairs())  # known_fraction's denominator (the logger's, every few episodes)
-        self._step_shape = (2 * self.n_features,)  # a state and a next state, as count_step takes them
+        self._step = np.zeros(2 * self.n_features, dtype=np.int64)  # a state and a next state, as count_step takes them
         self._n_actions = hierarchy.n_actions
         self._step_plan = self._compiled_plan()
         self._events = np.zeros((len(hierarchy.components) + 1, 3), dtype=np.int64)  # count_step's: (component, parent, flags)
@@ -298,7 +313,7 @@ class FactoredModel:
         self._raised_for: tuple[int, ...] = ()  # the node thresholds the raised arrays were built for
         self._arguments_for: tuple[Any, ...] = ()  # what count_step's bundled arguments were built for
         self._count: Any = None  # count_step as compiled for the bundle _count_for (see compiled_entry)
-        self._count_for: StepArguments | None = None
+        self._count_for: CountArguments | None = None
 
     def _compiled_plan(self) -> tuple[np.ndarray, ...] | None:
         """:func:`count_step`'s plan arrays (per action and component: the factor's table and
@@ -352,15 +367,16 @@ class FactoredModel:
         if self._step_plan is None:
             self._observe_tables(state, action, reward, next_state, terminated)
             return
+        step, n = self._step, self.n_features  # count_step reads the first half as the state
         try:
-            step = np.array([*state, *next_state], dtype=np.int64)
-        except (TypeError, ValueError):  # not whole numbers, or nested
-            step = None
-        if step is None or step.shape != self._step_shape:  # count_step reads the first half as the state
+            if len(state) != n or len(next_state) != n:
+                raise ValueError
+            step[:] = state + next_state if type(state) is list and type(next_state) is list else [*state, *next_state]
+        except (TypeError, ValueError, OverflowError):  # not whole numbers, nested, or of another length
             raise ValueError(
                 f"a transition's state and next state need {self.n_features} feature values each "
                 f"({', '.join(self.hierarchy.feature_names)}), got {state!r} and {next_state!r}"
-            )
+            ) from None
         action, reward, terminated = int(action), float(reward), bool(terminated)
         if not 0 <= action < self._n_actions:  # count_step indexes its plan by it, unchecked
             raise ValueError(f"action {action} is none of the {self.hierarchy.n_actions} actions {self.hierarchy.actions}")
@@ -387,8 +403,11 @@ class FactoredModel:
             for k, parent, row in self._new_rows[:n_new].tolist():
                 (self.transitions[self._plan[action][k].key] if k >= 0 else self.rewards[action]).record_row(parent, row)
         if n:
+            marks = self._marks()[action]
             for k, parent, flags in self._events[:n].tolist():
-                self._changed(self._plan[action][k].key if k >= 0 else None, action, parent, flags)
+                self._count_change(self._plan[action][k].key if k >= 0 else None, flags)
+                for mark, j, use, source, index in marks[k]:  # k = -1: the reward's, last
+                    mark(j, use, source, index, parent)
 
     def __getstate__(self) -> dict[str, Any]:
         """A copy or a pickle leaves the compiled bundle out (numba's objects neither pickle nor
@@ -396,10 +415,10 @@ class FactoredModel:
         state = self.__dict__.copy()
         state.pop("_arguments", None)
         state["_arguments_for"] = ()
-        state["_count"] = state["_count_for"] = None
+        state["_count"] = state["_count_for"] = state["_mark_table"] = None
         return state
 
-    def _step_arguments(self) -> StepArguments:
+    def _step_arguments(self) -> CountArguments:
         """:func:`count_step`'s arguments after the step's own: the plan, the raised thresholds
         and the stores' arrays, in one compiled bundle (built again when a store replaced one or
         a threshold was raised)."""
@@ -409,13 +428,11 @@ class FactoredModel:
         if stamp != self._arguments_for:
             raised, r_raised = self._raised_arrays() if any_raised else _NO_RAISED
             plan = self._step_plan
-            self._arguments = StepArguments((
+            self._arguments = CountArguments(  # in the order of CountArguments.fields
                 self.m, TransitionCounts.replan_delta, self.learned_termination, any_raised, self._events, self._new_rows,
-                *plan[:7], raised, plan[7], ts.index, ts.used, ts.total, ts.values, ts.counts, ts.probs, ts.known, ts.n_known, ts.width,
-                ts.scratch, *plan[8:12], r_raised, rs.index, rs.used, rs.total, rs.known, rs.n_known, rs.width,
-                rs.reward_sum, rs.reward_scale, rs.done_sum, rs.mean_reward, rs.done_prob, rs.outcomes, rs.outcome_n, rs.outcome_done,
-                rs.outcome_prob, rs.outcome_published,
-            ))
+                *plan[:7], raised, plan[7], ts.index, ts.used, ts.compiled(TransitionArrays),
+                *plan[8:12], r_raised, rs.index, rs.used, rs.compiled(RewardArrays),
+            )
             self._arguments_for = stamp
         return self._arguments
 
@@ -423,17 +440,47 @@ class FactoredModel:
         """A row's published model changed (or it reached a node's raised threshold): the
         version counters move and every node reading the row marks it (``key`` None: the reward
         row of ``action``)."""
-        structural, raised = bool(flags & STRUCTURAL), bool(flags & RAISED)
-        self.version += 1
-        self.structure_version += structural or raised
-        self.reweights += bool(flags & CHANGED) and not structural
+        self._count_change(key, flags)
         if key is None:
             for node in self._reward_readers_of(action):
                 node.reward_changed(action, parent)
         else:
-            self.changes[key] += 1
             for node in self._readers.get(key, ()):
                 node.factor_changed(key, parent)
+
+    def _count_change(self, key: tuple[int, int] | None, flags: int) -> None:
+        """The version counters of a row's change (:meth:`_changed`)."""
+        structural, raised = bool(flags & STRUCTURAL), bool(flags & RAISED)
+        self.version += 1
+        self.structure_version += structural or raised
+        self.reweights += bool(flags & CHANGED) and not structural
+        if key is not None:
+            self.changes[key] += 1
+
+    def _marks(self) -> list[list[tuple[tuple[Any, ...], ...]]]:
+        """Per action, per component and then for the reward: the marks a change of the row
+        the step counted makes, as ``(node's _mark_value, local action, use, source, parent
+        index)``: what :meth:`_changed` reaches through the readers and
+        :meth:`NodeModel.factor_changed` (:meth:`~NodeModel.reward_changed`), found once per
+        set of readers and sources, not per change."""
+        held = self._mark_table
+        if held is None or held[0] != self.sources_version:
+            table = []
+            for a, updates in enumerate(self._plan):
+                per_row = [
+                    tuple(
+                        (node._mark_value, j, (u.key, j), self.sources[u.key], index)
+                        for node in self._readers.get(u.key, ()) for j, index in node._uses.get(u.key, ())
+                    )
+                    for u in updates
+                ]
+                per_row.append(tuple(
+                    (node._mark_value, node.action_slot[a], ("reward", node.action_slot[a]), None, node.reward_index[node.action_slot[a]])
+                    for node in self._reward_readers_of(a)
+                ))
+                table.append(per_row)
+            held = self._mark_table = (self.sources_version, table)
+        return held[1]
 
     def _observe_tables(self, state: Sequence[int], action: int, reward: float, next_state: Sequence[int], terminated: bool) -> None:
         """:meth:`observe` table by table (new rows, parent learning's tests)."""
@@ -514,12 +561,12 @@ class FactoredModel:
     def subscribe(self, node: NodeModel) -> None:
         """Forward reward changes to ``node`` (its factors' readers it adds itself)."""
         self.subscribers.append(node)
-        self._reward_readers = None
+        self._reward_readers = self._mark_table = None
 
     def unsubscribe(self, node: NodeModel) -> None:
         """Stop forwarding count changes to ``node``."""
         self.subscribers.remove(node)
-        self._reward_readers = None
+        self._reward_readers = self._mark_table = None
         for readers in self._readers.values():
             if node in readers:
                 readers.remove(node)
@@ -721,7 +768,7 @@ class NodeModel:
         self._tables_for = -1  # the model's sources_version the kernel's table arrays were read for
         self._work: tuple[np.ndarray, np.ndarray] | None = None  # value iteration's buffers, kept (see _kernel)
         self._kernel_of: tuple[Any, ...] | None = None  # the arrays the compiled kernel holds, and it (see _kernel)
-        self._assembly: StepArguments | None = None  # assemble_and_relink's fixed arguments (see _assembly_arguments)
+        self._assembly: AssemblyArguments | None = None  # assemble_and_relink's fixed arguments (see _assembly_arguments)
         self._assembly_for: tuple[int, int, int] | None = None
         self._assembler: tuple[Any, ...] | None = None  # (kernel, bundle, assemble_and_relink compiled for them)
         del digits
@@ -966,7 +1013,7 @@ class NodeModel:
             self._tables_for = self.model.sources_version
         return self._tables
 
-    def _assembly_arguments(self) -> StepArguments | None:
+    def _assembly_arguments(self) -> AssemblyArguments | None:
         """:func:`assemble_and_relink`'s fixed arguments (the node's parent indexes and offsets,
         the tables in use, the stores' arrays), in one compiled bundle, built again when a
         store replaced an array or planning reads other tables; ``None`` where
@@ -975,12 +1022,12 @@ class NodeModel:
         stamp = (ts.generation, rs.generation, self.model.sources_version)
         if stamp != self._assembly_for:
             tables = self._kernel_tables()
-            self._assembly = None if tables is None else StepArguments((
+            self._assembly = None if tables is None else AssemblyArguments(  # in the order of AssemblyArguments.fields
                 self.learned_termination, self._stack_use, self._stack, self._offsets, self._offset_start, tables[0], tables[1],
                 ts.index, ts.total, ts.values, ts.probs, ts.width, self._reward_use,
                 np.array([self.model.rewards[a].index_start for a in self._action_ids], dtype=np.int64),
                 rs.index, rs.total, rs.mean_reward, rs.outcomes, rs.outcome_published, rs.outcome_prob, rs.done_prob,
-            ))
+            )
             self._assembly_for = stamp
         return self._assembly
 
@@ -1141,13 +1188,16 @@ class NodeModel:
         kernel = self._kernel()
         self.backups += self._kernel_of[9](kernel, index_vector(seeds), self.tol, _ALL_BACKUPS)  # kernel_propagate
 
-    def act(self, state: Sequence[int]) -> int:
-        """Greedy primitive action of this node at a full feature vector, planning first
-        (Algorithm 1, lines 22-24: the learner's path)."""
+    def act(self, state: Sequence[int], index: int | None = None) -> int:
+        """Greedy primitive action of this node at a full feature vector (``index``: its
+        :meth:`state_index`, if the caller has it), planning first (Algorithm 1, lines 22-24:
+        the learner's path)."""
         if self._has_dirty:
             self.plan()
         kernel = self._kernel()
-        return self._action_ids[self._kernel_of[8](kernel, self.state_index(state))]  # kernel_greedy_action, compiled for the kernel
+        if index is None:
+            index = self.state_index(state)
+        return self._action_ids[self._kernel_of[8](kernel, index)]  # kernel_greedy_action, compiled for the kernel
 
     def planned(self) -> NodeModel:
         """This node with its values up to date with the counts, without re-planning it:
