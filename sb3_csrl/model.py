@@ -213,6 +213,82 @@ def assemble_and_relink(kernel, bundle, states, j, m_local):
     return changes
 
 
+@njit(cache=True)
+def replan_rows(kernel, bundle, sorts, marked, m_local, tol, max_backups):
+    """Algorithm 1, lines 22-23, for one node in one compiled call: the states of every marked
+    ``(local action j, parent row u, value)`` triple in ``marked`` (those whose parent values
+    in row ``u`` of the node's stack are ``value``: ``sorts``, a :class:`NodeSorts`), per
+    action ascending and each once, re-assembled and relinked (:func:`assemble_and_relink`),
+    then value iteration from them all, action by action (:func:`sb3_csrl.planning.propagate_in`).
+    Returns ``(known changes, backups)``, or ``(-width, known changes so far)`` when an action's
+    rows need the branching grown to ``width`` first (nothing solved)."""
+    model = kernel.model
+    seen = kernel.queued  # all False, and left so
+    n_total = 0
+    for i in range(marked.shape[0]):
+        at = sorts.starts_at[marked[i, 1]] + marked[i, 2]
+        n_total += sorts.starts[at + 1] - sorts.starts[at]
+    gathered = np.empty(n_total, dtype=np.int64)
+    seeds = np.empty(n_total, dtype=np.int64)
+    n_seeds = 0
+    changes = 0
+    for j in range(model.nxt.shape[1]):
+        n = 0
+        for i in range(marked.shape[0]):
+            if marked[i, 0] != j:
+                continue
+            u = marked[i, 1]
+            at = sorts.starts_at[u] + marked[i, 2]
+            for r in range(sorts.starts[at], sorts.starts[at + 1]):
+                s = sorts.order[u, r]
+                if not seen[s]:
+                    seen[s] = True
+                    gathered[n] = s
+                    n += 1
+        if n == 0:
+            continue
+        states = np.sort(gathered[:n])
+        for i in range(n):
+            seen[states[i]] = False
+        c = assemble_and_relink(kernel, bundle, states, j, m_local)
+        if c < 0:
+            return c, changes
+        changes += c
+        seeds[n_seeds : n_seeds + n] = states
+        n_seeds += n
+    backups = planning.propagate_in(
+        model, kernel.links, kernel.values, kernel.reach, seeds[:n_seeds], tol, max_backups, kernel.queue, kernel.queued,
+    )
+    return changes, backups
+
+
+def _sort_by_value(values: np.ndarray, order: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bytes]:
+    """``(order, starts, occupied)`` of parent values over the node states: the states sorted
+    by value (stable, so ascending within a value), where each value's run starts, and per
+    value whether any state has it (one byte: what marking reads)."""
+    if order is None:
+        order = np.argsort(values, kind="stable")
+    starts = np.searchsorted(values[order], np.arange(int(values.max(initial=-1)) + 2))
+    return order, starts, (np.diff(starts) > 0).astype(np.uint8).tobytes()
+
+
+NodeSortsType, NodeSorts = named_bundle(
+    "NodeSorts", ("order", "starts", "starts_at"),
+    """Per row ``u`` of a node's parent values, its states sorted by value (``order[u]``) and where
+    each value's run starts (``starts`` from ``starts_at[u]``), as :func:`replan_rows` reads them
+    (:meth:`NodeModel._sorts_bundle`).""",
+    __name__,
+)
+
+
+@njit(cache=True)
+def _new_node_sorts(values):
+    return NodeSorts(*values)
+
+
+NodeSorts.construct = staticmethod(_new_node_sorts)
+
+
 AssemblyArgumentsType, AssemblyArguments = named_bundle(
     "AssemblyArguments", (
         "learned_termination",
@@ -783,9 +859,11 @@ class NodeModel:
         # (factor key or "reward", local action) -> (source, states sorted by parent value, where each
         # value's run starts, which values occur: see _inverse_of)
         self._inverse: dict[tuple[Any, int], tuple[Any, np.ndarray, np.ndarray, bytes]] = {}
-        # id of a parent-value array read as it is -> (it, its sorting): the uses that read one
-        # array (every action of a node whose parents are all its features) share one sort
-        self._sorted: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, bytes]] = {}
+        # per row of the parent values, its sort (see _sort_table): the uses that read one row
+        # (every action of a node whose parents are all its features) share it
+        self._sorts: tuple[Any, ...] | None = None
+        self._sorts_compiled: NodeSorts | None = None
+        self._replanner: tuple[Any, ...] | None = None  # (kernel, bundle, sorts, replan_rows compiled for them)
         self.version = 0  # bumped by every re-plan, so caches of this node's policy can tell
         self._planned_copy: tuple[tuple[int, int], NodeModel] | None = None  # see planned()
         self._reset_links()
@@ -839,6 +917,9 @@ class NodeModel:
         self._stack_use = np.array([[u for _, u in per] for per in uses], dtype=np.int64).reshape(len(self.actions), len(self.components))
         self.reward_index = [views[u] for u in reward_rows]
         self._reward_use = np.array(reward_rows, dtype=np.int64)
+        self._set_of_view = {id(view): (u, view) for u, view in enumerate(views)}  # a view -> its row (see _sort_of)
+        self._set_of_use = {(key, j): u for j, per in enumerate(uses) for key, u in per}  # a use (see _inverse_of) -> its row
+        self._set_of_use.update({("reward", j): u for j, u in enumerate(reward_rows)})
 
     def _component_offsets(self, h: Hierarchy) -> None:
         """What each value of each component adds to the node state index (its features'
@@ -907,17 +988,39 @@ class NodeModel:
             if entry is not None:  # another source (parent learning changed the parents): its marks first
                 self._resolve_marks(use, entry)
             values = index if source is None else source.project(index)
-            known = self._sorted.get(id(values))
-            if known is not None and known[0] is values:
-                order, starts, occupied = known[1:]
-            else:
-                order = np.argsort(values, kind="stable")
-                starts = np.searchsorted(values[order], np.arange(int(values.max(initial=-1)) + 2))
-                occupied = (np.diff(starts) > 0).astype(np.uint8).tobytes()
-                if values is index:  # a projection is a new array each time: only the index itself is shared
-                    self._sorted[id(index)] = (index, order, starts, occupied)
+            held = self._set_of_view.get(id(values))
+            if held is not None and held[1] is values:  # a row of the parent values read as it is: its sort is shared
+                table = self._sort_table()
+                order, starts, occupied = table[0][held[0]], table[1][held[0]], table[2][held[0]]
+            else:  # a projection (an accepted parent subset's values): a new array each time
+                order, starts, occupied = _sort_by_value(values)
             entry = self._inverse[use] = (source, order, starts, occupied)
         return entry
+
+    def _sort_table(self) -> tuple[np.ndarray, list[np.ndarray], list[bytes], np.ndarray, np.ndarray]:
+        """For every row of the node's parent values (:attr:`_stack`), what :meth:`_inverse_of`
+        gives: the states sorted by value [rows, S], each value's run starts and which values
+        occur; then the starts of all rows as one array and where each row's begin in it.
+        Built at once at the first mark (the compiled re-plan reads them all)."""
+        if self._sorts is None:
+            order = np.argsort(self._stack, axis=1, kind="stable")
+            starts, occupied = [], []
+            for values, row_order in zip(self._stack, order):
+                _, row_starts, row_occupied = _sort_by_value(values, row_order)
+                starts.append(row_starts.astype(np.int64))
+                occupied.append(row_occupied)
+            starts_at = np.cumsum([0] + [len(st) for st in starts]).astype(np.int64)
+            flat = np.concatenate(starts)
+            starts = [flat[starts_at[u] : starts_at[u + 1]] for u in range(len(starts))]  # views: one copy of each
+            self._sorts = (order, starts, occupied, flat, starts_at)
+        return self._sorts
+
+    def _sorts_bundle(self) -> NodeSorts:
+        """:meth:`_sort_table` as :func:`replan_rows` reads it."""
+        if self._sorts_compiled is None:
+            order, _, _, flat, starts_at = self._sort_table()
+            self._sorts_compiled = NodeSorts(order, flat, starts_at)
+        return self._sorts_compiled
 
     def _mark_value(self, j: int, use: tuple[Any, int], source: Any, index: np.ndarray, parent: int) -> None:
         """Mark the states (local action ``j``) whose parent value under ``use`` is ``parent``:
@@ -1135,6 +1238,7 @@ class NodeModel:
         copy); the copy builds its own at its first plan."""
         state = self.__dict__.copy()
         state["_kernel_of"] = state["_assembly"] = state["_assembly_for"] = state["_assembler"] = None
+        state["_sorts_compiled"] = state["_replanner"] = None
         return state
 
     def _reset_links(self) -> None:
@@ -1146,6 +1250,19 @@ class NodeModel:
         if not self._has_dirty:
             return
         start = time.perf_counter()
+        bundle = self._assembly_arguments()
+        if bundle is not None and not any(self._pending):  # only marked values: one compiled call
+            self._replan_compiled(bundle)
+        else:
+            self._replan_rows()
+        self._has_dirty = False
+        self.replans += 1
+        self.version += 1
+        self.planning_time += time.perf_counter() - start
+
+    def _replan_rows(self) -> None:
+        """:meth:`plan`'s re-assembly and value iteration, action by action (the numpy
+        assembly, or states marked one by one: after loading, a parent subset switched)."""
         seeds = []
         for j in range(len(self.actions)):
             if not (self._pending[j] or self._pending_values[j]):
@@ -1155,13 +1272,37 @@ class NodeModel:
             if len(states):
                 self._assemble(j, states)
                 seeds.append(states)
-        self._has_dirty = False
         self._planned_copy = None
         if seeds:
             self._solve(seeds[0] if len(seeds) == 1 else np.concatenate(seeds))
-        self.replans += 1
-        self.version += 1
-        self.planning_time += time.perf_counter() - start
+
+    def _replan_compiled(self, bundle: AssemblyArguments) -> None:
+        """:meth:`_replan_rows` in one compiled call (:func:`replan_rows`): the marked
+        ``(local action, parent row, value)`` triples in, the rows re-assembled, relinked and
+        solved; called again after the branching grew (the rows assembled before count their
+        changes once: assembling a row again changes nothing)."""
+        set_of_use, flat = self._set_of_use, []
+        for j, pairs in enumerate(self._pending_values):
+            if pairs:
+                for use, parent in pairs:
+                    flat += (j, set_of_use[use], parent)
+                pairs.clear()  # a planned view has its own sets (see planned)
+        marked = np.array(flat, dtype=np.int64).reshape(-1, 3)
+        sorts = self._sorts_bundle()
+        while True:
+            kernel = self._kernel()
+            held = self._replanner
+            if held is None or held[0] is not kernel or held[1] is not bundle or held[2] is not sorts:  # compiled for their types
+                call = compiled_entry(replan_rows, kernel, bundle, sorts, marked, self.m_local, self.tol, _ALL_BACKUPS)
+                held = self._replanner = (kernel, bundle, sorts, call)
+            changes, backups = held[3](kernel, bundle, sorts, marked, self.m_local, self.tol, _ALL_BACKUPS)
+            if changes >= 0:
+                break
+            self.known_changes += backups  # what the rows assembled before the one that needs room changed
+            self._widen(-changes)
+        self.known_changes += changes
+        self.backups += backups
+        self._planned_copy = None
 
     def rebuild(self) -> None:
         """Assemble every row from the counts and solve from scratch (after loading)."""

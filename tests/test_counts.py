@@ -145,9 +145,10 @@ def test_published_distribution_moves_only_past_replan_delta(seed, m):
         assert got == (published + [0.0] * (len(order) - len(published)) if published is not None else [0.0] * len(order))
 
 
-def _plan_kept_and_fresh(hierarchy, seed: int, m: int) -> list[NodeModel]:
+def _plan_kept_and_fresh(hierarchy, seed: int, m: int, row_by_row: bool = False) -> list[NodeModel]:
     """Two models fed the same random stochastic transitions, one keeping its compiled bundles
-    between calls, one building them afresh at every call; their root nodes planned and
+    between calls, one building them afresh at every call (``row_by_row``: the second instead
+    re-plans action by action, as without the compiled re-plan); their root nodes planned and
     queried alike after every batch, and compared (see the tests below)."""
 
     class FreshModel(FactoredModel):
@@ -164,9 +165,13 @@ def _plan_kept_and_fresh(hierarchy, seed: int, m: int) -> list[NodeModel]:
             self._assembly_for = None
             return super()._assembly_arguments()
 
+    class RowsNode(NodeModel):
+        def _replan_compiled(self, bundle):
+            self._replan_rows()
+
     mdp = FactoredMDP.random(hierarchy, seed, True)
-    kept, fresh = FactoredModel(hierarchy, m), FreshModel(hierarchy, m)
-    nodes = [NodeModel(kept, "root", gamma=0.9, v_max=10.0), FreshNode(fresh, "root", gamma=0.9, v_max=10.0)]
+    kept, fresh = FactoredModel(hierarchy, m), (FactoredModel if row_by_row else FreshModel)(hierarchy, m)
+    nodes = [NodeModel(kept, "root", gamma=0.9, v_max=10.0), (RowsNode if row_by_row else FreshNode)(fresh, "root", gamma=0.9, v_max=10.0)]
     rng = np.random.default_rng(seed)
     for steps in (2, 10, 60, 60, 60, 60):  # a few first: the nodes plan before a stochastic factor widens them
         _feed(kept, mdp, seed, steps)
@@ -178,6 +183,7 @@ def _plan_kept_and_fresh(hierarchy, seed: int, m: int) -> list[NodeModel]:
         assert [node.act(state) for node in nodes] == [nodes[0].act(state)] * 2
         for name in ("nxt", "prob", "reward", "known", "values", "reach"):
             np.testing.assert_array_equal(getattr(nodes[0], name), getattr(nodes[1], name), err_msg=name)
+        assert (nodes[0].known_changes, nodes[0].backups) == (nodes[1].known_changes, nodes[1].backups)
     return nodes
 
 
@@ -200,6 +206,30 @@ def test_kept_compiled_bundles_plan_as_fresh_ones_across_a_widening():
         nodes=[Task("T", ["f0", "f1"], ["a0", "a1"], goal={"f0": 2})], root=["T"],
     )
     nodes = _plan_kept_and_fresh(hierarchy, 0, 1)
+    assert nodes[0].nxt.shape[2] > 1, "the stochastic factors widened the node"
+
+
+@settings(max_examples=20, deadline=None)
+@given(hierarchies(), st.integers(0, 2**16), st.integers(1, 2))
+def test_the_compiled_re_plan_plans_as_action_by_action(hierarchy, seed, m):
+    """A node's re-plan in one compiled call (the marked values' states gathered, each action's
+    rows assembled and relinked, then one value iteration) gives every row, value and reach,
+    the count of rows that switched between known and unknown and the backups exactly as
+    re-planning action by action in Python."""
+    _plan_kept_and_fresh(hierarchy, seed, m, row_by_row=True)
+
+
+def test_the_compiled_re_plan_plans_as_action_by_action_across_a_widening():
+    """The same where a stochastic factor widens the node in the middle of a re-plan (the
+    call returns, the node widens and calls again; the actions assembled before count their
+    known changes once)."""
+    from sb3_csrl.hierarchy import Hierarchy, Task
+
+    hierarchy = Hierarchy(
+        features={"f0": 3, "f1": 3}, actions=["a0", "a1"],
+        nodes=[Task("T", ["f0", "f1"], ["a0", "a1"], goal={"f0": 2})], root=["T"],
+    )
+    nodes = _plan_kept_and_fresh(hierarchy, 0, 1, row_by_row=True)
     assert nodes[0].nxt.shape[2] > 1, "the stochastic factors widened the node"
 
 

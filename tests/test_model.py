@@ -856,7 +856,9 @@ def test_actions_with_the_same_parents_share_one_parent_index_and_one_sort():
         node.reward_changed(a, 4)  # the reward row of parent value 4 changed
     rows = node.pending_rows()
     assert rows.tolist() == [[0, 4], [1, 4]]  # the one state whose parents {x, y} read 4, for each action
-    assert len(node._sorted) == 1  # one sort served both actions
+    order = node._sort_table()[0]
+    assert len(order) == 1 and len(node._inverse) == 2  # one sort, of the one parent set, served both actions' uses
+    assert all(np.shares_memory(entry[1], order) for entry in node._inverse.values())
 
 
 def test_marks_made_under_one_parent_subset_survive_a_switch_to_another():
