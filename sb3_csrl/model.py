@@ -214,14 +214,15 @@ def assemble_and_relink(kernel, bundle, states, j, m_local):
 
 
 @njit(cache=True)
-def replan_rows(kernel, bundle, sorts, marked, m_local, tol, max_backups):
+def replan_rows(kernel, bundle, sorts, marked, first, m_local, tol, max_backups):
     """Algorithm 1, lines 22-23, for one node in one compiled call: the states of every marked
     ``(local action j, parent row u, value)`` triple in ``marked`` (those whose parent values
     in row ``u`` of the node's stack are ``value``: ``sorts``, a :class:`NodeSorts`), per
-    action ascending and each once, re-assembled and relinked (:func:`assemble_and_relink`),
-    then value iteration from them all, action by action (:func:`sb3_csrl.planning.propagate_in`).
-    Returns ``(known changes, backups)``, or ``(-width, known changes so far)`` when an action's
-    rows need the branching grown to ``width`` first (nothing solved)."""
+    action ascending and each once, re-assembled and relinked (:func:`assemble_and_relink`;
+    the actions before ``first`` were already), then value iteration from them all, action by
+    action (:func:`sb3_csrl.planning.propagate_in`). Returns ``(known changes, backups, -1)``, or
+    ``(-width, known changes so far, j)`` when action ``j``'s rows need the branching grown to
+    ``width`` first (nothing solved; the caller widens and calls again from ``j``)."""
     model = kernel.model
     seen = kernel.queued  # all False, and left so
     n_total = 0
@@ -250,16 +251,17 @@ def replan_rows(kernel, bundle, sorts, marked, m_local, tol, max_backups):
         states = np.sort(gathered[:n])
         for i in range(n):
             seen[states[i]] = False
-        c = assemble_and_relink(kernel, bundle, states, j, m_local)
-        if c < 0:
-            return c, changes
-        changes += c
+        if j >= first:
+            c = assemble_and_relink(kernel, bundle, states, j, m_local)
+            if c < 0:
+                return c, changes, j
+            changes += c
         seeds[n_seeds : n_seeds + n] = states
         n_seeds += n
     backups = planning.propagate_in(
         model, kernel.links, kernel.values, kernel.reach, seeds[:n_seeds], tol, max_backups, kernel.queue, kernel.queued,
     )
-    return changes, backups
+    return changes, backups, -1
 
 
 def _sort_by_value(values: np.ndarray, order: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bytes]:
@@ -482,8 +484,11 @@ class FactoredModel:
             marks = self._marks()[action]
             for k, parent, flags in self._events[:n].tolist():
                 self._count_change(self._plan[action][k].key if k >= 0 else None, flags)
-                for mark, j, use, source, index in marks[k]:  # k = -1: the reward's, last
-                    mark(j, use, source, index, parent)
+                for node, pairs, use, occupied in marks[k]:  # k = -1: the reward's, last (NodeModel._mark_value, inlined)
+                    if parent < len(occupied) and occupied[parent]:
+                        node.marks += 1
+                        pairs.add((use, parent))
+                        node._has_dirty = True
 
     def __getstate__(self) -> dict[str, Any]:
         """A copy or a pickle leaves the compiled bundle out (numba's objects neither pickle nor
@@ -535,24 +540,25 @@ class FactoredModel:
 
     def _marks(self) -> list[list[tuple[tuple[Any, ...], ...]]]:
         """Per action, per component and then for the reward: the marks a change of the row
-        the step counted makes, as ``(node's _mark_value, local action, use, source, parent
-        index)``: what :meth:`_changed` reaches through the readers and
-        :meth:`NodeModel.factor_changed` (:meth:`~NodeModel.reward_changed`), found once per
-        set of readers and sources, not per change."""
+        the step counted makes, as ``(node, its marked pairs of the local action, use, which
+        parent values occur)``: what :meth:`_changed` reaches through the readers,
+        :meth:`NodeModel.factor_changed` (:meth:`~NodeModel.reward_changed`) and
+        :meth:`NodeModel._mark_value`, found once per set of readers and sources, not per change
+        (a node empties its sets of pairs in place)."""
         held = self._mark_table
         if held is None or held[0] != self.sources_version:
             table = []
             for a, updates in enumerate(self._plan):
                 per_row = [
                     tuple(
-                        (node._mark_value, j, (u.key, j), self.sources[u.key], index)
+                        _mark_of(node, j, (u.key, j), self.sources[u.key], index)
                         for node in self._readers.get(u.key, ()) for j, index in node._uses.get(u.key, ())
                     )
                     for u in updates
                 ]
                 per_row.append(tuple(
-                    (node._mark_value, node.action_slot[a], ("reward", node.action_slot[a]), None, node.reward_index[node.action_slot[a]])
-                    for node in self._reward_readers_of(a)
+                    _mark_of(node, j, ("reward", j), None, node.reward_index[j])
+                    for node in self._reward_readers_of(a) for j in (node.action_slot[a],)
                 ))
                 table.append(per_row)
             held = self._mark_table = (self.sources_version, table)
@@ -755,6 +761,11 @@ class FactoredModel:
         rows that became known, of known rows re-weighted, of parent-subset switches, and the
         nodes' thresholds summed (one more per raise)."""
         return (self.structure_version, self.reweights, self.sources_version, sum(node.m_local for node in self.subscribers))
+
+
+def _mark_of(node: NodeModel, j: int, use: tuple[Any, int], source: Any, index: np.ndarray) -> tuple[Any, ...]:
+    """One entry of :meth:`FactoredModel._marks`: what :meth:`NodeModel._mark_value` reads."""
+    return node, node._pending_values[j], use, node._inverse_of(use, source, index)[3]
 
 
 def _by_table(state: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
@@ -1078,7 +1089,10 @@ class NodeModel:
 
     def _clear_pending(self) -> None:
         self._pending = [[] for _ in self.actions]  # per local action: state arrays to re-assemble
-        self._pending_values = [set() for _ in self.actions]  # and (use, parent value) pairs whose states are
+        if not hasattr(self, "_pending_values"):  # and (use, parent value) pairs whose states are; emptied in place
+            self._pending_values: list[set[tuple[Any, int]]] = [set() for _ in self.actions]  # (the model's marks hold them)
+        for pairs in self._pending_values:
+            pairs.clear()
         self._has_dirty = False
 
     @property
@@ -1268,7 +1282,8 @@ class NodeModel:
             if not (self._pending[j] or self._pending_values[j]):
                 continue  # no marks for this action (most actions of most plans)
             states = self._pending_states(j)
-            self._pending[j], self._pending_values[j] = [], set()
+            self._pending[j] = []
+            self._pending_values[j].clear()
             if len(states):
                 self._assemble(j, states)
                 seeds.append(states)
@@ -1279,8 +1294,9 @@ class NodeModel:
     def _replan_compiled(self, bundle: AssemblyArguments) -> None:
         """:meth:`_replan_rows` in one compiled call (:func:`replan_rows`): the marked
         ``(local action, parent row, value)`` triples in, the rows re-assembled, relinked and
-        solved; called again after the branching grew (the rows assembled before count their
-        changes once: assembling a row again changes nothing)."""
+        solved; where an action's rows need a wider branching, the node widens and the call
+        goes on from that action, as :meth:`_assemble` would (relinking a row again would
+        reorder the predecessor lists, and with them value iteration's queue)."""
         set_of_use, flat = self._set_of_use, []
         for j, pairs in enumerate(self._pending_values):
             if pairs:
@@ -1289,16 +1305,17 @@ class NodeModel:
                 pairs.clear()  # a planned view has its own sets (see planned)
         marked = np.array(flat, dtype=np.int64).reshape(-1, 3)
         sorts = self._sorts_bundle()
+        first = 0
         while True:
             kernel = self._kernel()
             held = self._replanner
             if held is None or held[0] is not kernel or held[1] is not bundle or held[2] is not sorts:  # compiled for their types
-                call = compiled_entry(replan_rows, kernel, bundle, sorts, marked, self.m_local, self.tol, _ALL_BACKUPS)
+                call = compiled_entry(replan_rows, kernel, bundle, sorts, marked, first, self.m_local, self.tol, _ALL_BACKUPS)
                 held = self._replanner = (kernel, bundle, sorts, call)
-            changes, backups = held[3](kernel, bundle, sorts, marked, self.m_local, self.tol, _ALL_BACKUPS)
+            changes, backups, first = held[3](kernel, bundle, sorts, marked, first, self.m_local, self.tol, _ALL_BACKUPS)
             if changes >= 0:
                 break
-            self.known_changes += backups  # what the rows assembled before the one that needs room changed
+            self.known_changes += backups  # what the actions assembled before the one that needs room changed
             self._widen(-changes)
         self.known_changes += changes
         self.backups += backups

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from factored_mdp import FactoredMDP, hierarchies
@@ -209,8 +209,17 @@ def test_kept_compiled_bundles_plan_as_fresh_ones_across_a_widening():
     assert nodes[0].nxt.shape[2] > 1, "the stochastic factors widened the node"
 
 
-@settings(max_examples=20, deadline=None)
+def _one_task_of_two_features():
+    from sb3_csrl.hierarchy import Hierarchy, Task
+
+    return Hierarchy(
+        features={"f0": 3, "f1": 2}, actions=["a0", "a1"], nodes=[Task("task0", ["f0", "f1"], ["a0"], goal={"f0": 0})], root=["task0"],
+    )
+
+
+@settings(max_examples=50, deadline=None)
 @given(hierarchies(), st.integers(0, 2**16), st.integers(1, 2))
+@example(_one_task_of_two_features(), 96, 1)  # a widening mid-re-plan: calling again from the first action relinked rows twice
 def test_the_compiled_re_plan_plans_as_action_by_action(hierarchy, seed, m):
     """A node's re-plan in one compiled call (the marked values' states gathered, each action's
     rows assembled and relinked, then one value iteration) gives every row, value and reach,
