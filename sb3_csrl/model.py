@@ -1018,7 +1018,7 @@ class NodeModel:
             starts, occupied = [], []
             for values, row_order in zip(self._stack, order):
                 _, row_starts, row_occupied = _sort_by_value(values, row_order)
-                starts.append(row_starts.astype(np.int64))
+                starts.append(row_starts.astype(np.int64, copy=False))
                 occupied.append(row_occupied)
             starts_at = np.cumsum([0] + [len(st) for st in starts]).astype(np.int64)
             flat = np.concatenate(starts)
