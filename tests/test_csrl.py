@@ -194,3 +194,22 @@ def test_a_learning_model_copies_and_the_copy_learns_as_the_original(copier):
     assert a.keys() == b.keys()
     for name in a:
         np.testing.assert_array_equal(a[name].numpy(), b[name].numpy(), err_msg=name)
+
+
+def test_act_reuses_the_goal_checks_index_only_for_its_own_state_and_task():
+    """observe checks the running leaf's goal on the next state and keeps that state's index in
+    the leaf's node for the next act. An act in that state gives the action a fresh look-up
+    gives; an act in any other state (a reset, a caller's own state) looks it up afresh."""
+    import copy
+
+    core = CSRL("CSRL/PickupPlace-v0", seed=3).learn(3_000).core
+    ex = core.executions[0]
+    assert ex.goal_checked is not None and ex.goal_checked[2] is not None, "a leaf task runs, its goal checked"
+    rng = np.random.default_rng(0)
+    nvec = list(core.hierarchy.features.values())
+    states = [list(ex.goal_checked[0])] + [[int(rng.integers(n)) for n in nvec] for _ in range(60)]
+    for state in states:
+        kept, fresh = copy.deepcopy(core), copy.deepcopy(core)
+        fresh.executions[0].goal_checked = None  # no check kept: the goal is checked and the state indexed anew
+        assert kept.act_all([state]) == fresh.act_all([state]), state
+        assert kept.executions[0].stack == fresh.executions[0].stack
