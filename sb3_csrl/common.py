@@ -459,17 +459,17 @@ class TabularModelBased(BaseAlgorithm):
             f"before it, and can be saved or trained further: the next learn() resets the environment)"
         )
 
-    def _observed(self, observation: Any, what: str, cardinalities: tuple[int, ...]) -> list[int]:
-        """An observation as feature values, checked against the observation space (the
-        features' ``cardinalities``) before anything is counted (an out-of-range value would be
+    def _observed(self, observation: Any, what: str, ranges: tuple[range, ...]) -> list[int]:
+        """An observation as feature values, checked against the observation space (each
+        feature's values, ``ranges``) before anything is counted (an out-of-range value would be
         learned into a wrong row)."""
         if type(observation) is np.ndarray and observation.ndim == 1 and observation.dtype.kind in "iu":
             values = observation.tolist()  # the common case (a VecEnv's row of whole numbers), checked without numpy
-            if len(values) == len(cardinalities) and min(values, default=0) >= 0 and all(map(operator.lt, values, cardinalities)):
+            if len(values) == len(ranges) and all(map(operator.contains, ranges, values)):
                 return values
         else:
             values = np.atleast_1d(observation).tolist()
-            if len(values) == len(cardinalities) and all(type(v) is int and 0 <= v < n for v, n in zip(values, cardinalities)):
+            if len(values) == len(ranges) and all(type(v) is int and v in r for v, r in zip(values, ranges)):
                 return values
         try:
             rows, _ = feature_rows(observation, self.core.hierarchy, self.observation_space, what)
@@ -534,7 +534,7 @@ class TabularModelBased(BaseAlgorithm):
         envs = range(n_envs)
         what = [self._what("the observation", i, n_envs) for i in envs]  # how an error names each env's observations
         what_next = [self._what("the next observation", i, n_envs) for i in envs]
-        cardinalities = tuple(core.hierarchy.features.values())  # what _observed checks each observation against
+        ranges = tuple(range(n) for n in core.hierarchy.features.values())  # what _observed checks each observation against
         r_max = self._optimistic_r_max()  # what _observed_reward warns above (a setting: fixed)
         obs = self._last_obs
         checked_next: list[Any] = [None] * n_envs  # the last step's next states, where no episode ended
@@ -543,14 +543,14 @@ class TabularModelBased(BaseAlgorithm):
             while self.num_timesteps < total_timesteps:
                 # one VecEnv step: every env acts on the same model, then the n_envs transitions
                 # are checked and counted in env index order (the next act_all re-plans once)
-                states = [self._observed(obs[i], what[i], cardinalities) if checked_next[i] is None else checked_next[i] for i in envs]
+                states = [self._observed(obs[i], what[i], ranges) if checked_next[i] is None else checked_next[i] for i in envs]
                 self._before_step()
                 before = core.acting_state()
                 try:  # from "actions chosen" to "transitions checked": a failure records nothing
                     actions = core.act_all(states)
                     new_obs, rewards, dones, infos = env.step(np.array(actions))
                     next_states = [
-                        self._observed(infos[i]["terminal_observation"] if dones[i] else new_obs[i], what_next[i], cardinalities) for i in envs
+                        self._observed(infos[i]["terminal_observation"] if dones[i] else new_obs[i], what_next[i], ranges) for i in envs
                     ]
                     checked = [self._observed_reward(rewards[i], r_max) for i in envs]
                 except ObservationError as e:
