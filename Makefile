@@ -51,8 +51,8 @@ bench-speed: $(VENV)/.installed-plot
 # CI's guard: the median ratio of two seeds at most MAX_SPEED_RATIO (measured in one run: see the README).
 # The ratio moves with the machine: the same commit measured 3.8 and 5.3-5.7 on two days here
 # (docs/RESULTS.md, Speed), so the limit is about 1.4 times the highest of today's code
-# (2.5-3.0 on 2026-12-24).
-MAX_SPEED_RATIO ?= 4.2
+# (2.4-2.6 on 2026-12-24, evening).
+MAX_SPEED_RATIO ?= 3.6
 bench-speed-check: $(VENV)/.installed-plot
 	$(BIN)/python -m sb3_csrl.benchmark.speed --seeds 1,2 --max-ratio $(MAX_SPEED_RATIO)
 
