@@ -838,6 +838,25 @@ CountArgumentsType, CountArguments = named_bundle(
     the stores' arrays (:meth:`sb3_csrl.model.FactoredModel._step_arguments`), built again
     whenever one of its arrays is replaced (a store grew) or a threshold is raised.""",
 )
+AssemblyArgumentsType, AssemblyArguments = named_bundle(
+    "AssemblyArguments", (
+        "learned_termination",
+        # per local action and component the row of the node's parent values (stack) it reads, the components' offsets
+        "uses", "stack", "offsets", "offset_start",
+        # per local action and component the table in use and its index's start; the transition store's arrays
+        "table_t", "table_start", "t_index", "t_total", "t_values", "t_probs", "t_width",
+        # per local action the row of its reward features' values and its reward table's index start; the reward store's arrays
+        "reward_use", "r_start", "r_index", "r_total", "r_mean", "r_outcomes", "r_published", "r_outcome_prob", "r_done",
+    ),
+    """:func:`sb3_csrl.model.assemble_and_relink`'s fixed arguments for one node
+    (:meth:`sb3_csrl.model.NodeModel._assembly_arguments`).""",
+)
+NodeSortsType, NodeSorts = named_bundle(
+    "NodeSorts", ("order", "starts", "starts_at"),
+    """Per row ``u`` of a node's parent values, its states sorted by value (``order[u]``) and where
+    each value's run starts (``starts`` from ``starts_at[u]``), as
+    :func:`sb3_csrl.model.replan_rows` reads them (:meth:`sb3_csrl.marks.RowMarks.compiled_sorts`).""",
+)
 
 
 @njit(cache=True)
@@ -855,6 +874,18 @@ def _new_count_arguments(values):
     return CountArguments(*values)
 
 
+@njit(cache=True)
+def _new_assembly_arguments(values):
+    return AssemblyArguments(*values)
+
+
+@njit(cache=True)
+def _new_node_sorts(values):
+    return NodeSorts(*values)
+
+
 TransitionArrays.construct = staticmethod(_new_transition_arrays)  # compiled once per checkout (numba's cache)
 RewardArrays.construct = staticmethod(_new_reward_arrays)
 CountArguments.construct = staticmethod(_new_count_arguments)
+AssemblyArguments.construct = staticmethod(_new_assembly_arguments)
+NodeSorts.construct = staticmethod(_new_node_sorts)

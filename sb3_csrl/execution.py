@@ -317,9 +317,9 @@ class CSRLCore:
         """Learn from one real transition of environment ``env`` (Algorithm 1, lines 25-28)."""
         ex = self.executions[env]
         leaf = self.nodes.get(ex.stack[-1]) if ex.stack else None
-        marks = leaf.marks if leaf is not None else 0
+        marks = leaf.marked.count if leaf is not None else 0
         self.model.observe(state, action, reward, next_state, terminated)
-        if leaf is not None and leaf.marks != marks:
+        if leaf is not None and leaf.marked.count != marks:
             ex.touched = True  # for the stuck watch: this env's own experience reached its task
         self.steps += 1
         ex.steps += 1

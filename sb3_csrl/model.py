@@ -34,12 +34,13 @@ import numpy as np
 from numba import njit
 
 from sb3_csrl import planning
-from sb3_csrl.counts import (  # noqa: F401  (DENSE_INDEX_LIMIT and check_saved: read through this module too)
-    CHANGED, DENSE_INDEX_LIMIT, NEEDS_ROOM, NEEDS_SLOT, RAISED, STRUCTURAL, CountArguments, CountStore, RewardArrays, RewardCounts,
-    TransitionArrays, TransitionCounts, check_saved, count_step, named_bundle,
+from sb3_csrl.counts import (  # noqa: F401  (read through this module too; the types: numba's caches name them here)
+    CHANGED, DENSE_INDEX_LIMIT, NEEDS_ROOM, NEEDS_SLOT, RAISED, STRUCTURAL, AssemblyArguments, AssemblyArgumentsType, CountArguments,
+    CountStore, NodeSortsType, RewardArrays, RewardCounts, TransitionArrays, TransitionCounts, check_saved, count_step,
 )
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, condition_mask, mixed_radix
+from sb3_csrl.marks import RowMarks, sorted_union  # noqa: F401  (sorted_union: read through this module too)
 from sb3_csrl.parents import FactorParents, FactorSource, ParentLearning, factor_source
 
 
@@ -217,7 +218,7 @@ def assemble_and_relink(kernel, bundle, states, j, m_local):
 def replan_rows(kernel, bundle, sorts, marked, first, m_local, tol, max_backups):
     """Algorithm 1, lines 22-23, for one node in one compiled call: the states of every marked
     ``(local action j, parent row u, value)`` triple in ``marked`` (those whose parent values
-    in row ``u`` of the node's stack are ``value``: ``sorts``, a :class:`NodeSorts`), per
+    in row ``u`` of the node's stack are ``value``: ``sorts``, a :class:`~sb3_csrl.counts.NodeSorts`), per
     action ascending and each once, re-assembled and relinked (:func:`assemble_and_relink`;
     the actions before ``first`` were already), then value iteration from them all, action by
     action (:func:`sb3_csrl.planning.propagate_in`). Returns ``(known changes, backups, -1)``, or
@@ -262,56 +263,6 @@ def replan_rows(kernel, bundle, sorts, marked, first, m_local, tol, max_backups)
         model, kernel.links, kernel.values, kernel.reach, seeds[:n_seeds], tol, max_backups, kernel.queue, kernel.queued,
     )
     return changes, backups, -1
-
-
-def _sort_by_value(values: np.ndarray, order: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bytes]:
-    """``(order, starts, occupied)`` of parent values over the node states: the states sorted
-    by value (stable, so ascending within a value), where each value's run starts, and per
-    value whether any state has it (one byte: what marking reads)."""
-    if order is None:
-        order = np.argsort(values, kind="stable")
-    starts = np.searchsorted(values[order], np.arange(int(values.max(initial=-1)) + 2))
-    return order, starts, (np.diff(starts) > 0).astype(np.uint8).tobytes()
-
-
-NodeSortsType, NodeSorts = named_bundle(
-    "NodeSorts", ("order", "starts", "starts_at"),
-    """Per row ``u`` of a node's parent values, its states sorted by value (``order[u]``) and where
-    each value's run starts (``starts`` from ``starts_at[u]``), as :func:`replan_rows` reads them
-    (:meth:`NodeModel._sorts_bundle`).""",
-    __name__,
-)
-
-
-@njit(cache=True)
-def _new_node_sorts(values):
-    return NodeSorts(*values)
-
-
-NodeSorts.construct = staticmethod(_new_node_sorts)
-
-
-AssemblyArgumentsType, AssemblyArguments = named_bundle(
-    "AssemblyArguments", (
-        "learned_termination",
-        # per local action and component the row of the node's parent values (stack) it reads, the components' offsets
-        "uses", "stack", "offsets", "offset_start",
-        # per local action and component the table in use and its index's start; the transition store's arrays
-        "table_t", "table_start", "t_index", "t_total", "t_values", "t_probs", "t_width",
-        # per local action the row of its reward features' values and its reward table's index start; the reward store's arrays
-        "reward_use", "r_start", "r_index", "r_total", "r_mean", "r_outcomes", "r_published", "r_outcome_prob", "r_done",
-    ),
-    """:func:`assemble_and_relink`'s fixed arguments for one node (:meth:`NodeModel._assembly_arguments`).""",
-    __name__,
-)
-
-
-@njit(cache=True)
-def _new_assembly_arguments(values):
-    return AssemblyArguments(*values)
-
-
-AssemblyArguments.construct = staticmethod(_new_assembly_arguments)  # compiled once per checkout (numba's cache)
 
 
 class FactoredModel:
@@ -484,11 +435,11 @@ class FactoredModel:
             marks = self._marks()[action]
             for k, parent, flags in self._events[:n].tolist():
                 self._count_change(self._plan[action][k].key if k >= 0 else None, flags)
-                for node, pairs, use, occupied in marks[k]:  # k = -1: the reward's, last (NodeModel._mark_value, inlined)
+                for marked, pairs, use, occupied in marks[k]:  # k = -1: the reward's, last (RowMarks.mark_value, inlined)
                     if parent < len(occupied) and occupied[parent]:
-                        node.marks += 1
+                        marked.count += 1
                         pairs.add((use, parent))
-                        node._has_dirty = True
+                        marked.dirty = True
 
     def __getstate__(self) -> dict[str, Any]:
         """A copy or a pickle leaves the compiled bundle out (numba's objects neither pickle nor
@@ -540,11 +491,11 @@ class FactoredModel:
 
     def _marks(self) -> list[list[tuple[tuple[Any, ...], ...]]]:
         """Per action, per component and then for the reward: the marks a change of the row
-        the step counted makes, as ``(node, its marked pairs of the local action, use, which
-        parent values occur)``: what :meth:`_changed` reaches through the readers,
+        the step counted makes, as ``(node's RowMarks, its marked pairs of the local action,
+        use, which parent values occur)``: what :meth:`_changed` reaches through the readers,
         :meth:`NodeModel.factor_changed` (:meth:`~NodeModel.reward_changed`) and
-        :meth:`NodeModel._mark_value`, found once per set of readers and sources, not per change
-        (a node empties its sets of pairs in place)."""
+        :meth:`~sb3_csrl.marks.RowMarks.mark_value`, found once per set of readers and sources,
+        not per change (the marks empty their sets of pairs in place)."""
         held = self._mark_table
         if held is None or held[0] != self.sources_version:
             table = []
@@ -764,8 +715,9 @@ class FactoredModel:
 
 
 def _mark_of(node: NodeModel, j: int, use: tuple[Any, int], source: Any, index: np.ndarray) -> tuple[Any, ...]:
-    """One entry of :meth:`FactoredModel._marks`: what :meth:`NodeModel._mark_value` reads."""
-    return node, node._pending_values[j], use, node._inverse_of(use, source, index)[3]
+    """One entry of :meth:`FactoredModel._marks`: what :meth:`RowMarks.mark_value` reads."""
+    marked = node.marked
+    return marked, marked.values[j], use, marked.inverse_of(use, source, index)[3]
 
 
 def _by_table(state: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
@@ -776,19 +728,6 @@ def _by_table(state: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         parts = name.split(".", 3 if name.startswith(("transition.", "parents.")) else 2)
         groups.setdefault(".".join(parts[:-1]) + ".", {})[parts[-1]] = arr
     return groups
-
-
-def sorted_union(arrays: list[np.ndarray]) -> np.ndarray:
-    """``np.unique(np.concatenate(arrays))`` without its overhead (a plan merges a few short
-    runs of marked states thousands of times): the values ascending, each once."""
-    merged = np.concatenate(arrays)
-    merged.sort()
-    if len(merged) > 1:
-        first = np.empty(len(merged), dtype=bool)
-        first[0] = True
-        np.not_equal(merged[1:], merged[:-1], out=first[1:])
-        merged = merged[first]
-    return merged
 
 
 class NodeModel:
@@ -811,7 +750,6 @@ class NodeModel:
         self.learned_termination = learned_termination  # False: the root goal says when episodes end
         self.m_local = model.m  # this node's threshold; raised when the node is stuck (see raise_threshold)
         self.known_changes = 0  # rows that switched between known and unknown, ever
-        self.marks = 0  # count changes that reached this node's rows (the stuck watch tells whose they were)
         self.model = model
         self.name = name
         self.gamma = gamma
@@ -866,14 +804,6 @@ class NodeModel:
         self.known = np.zeros((S, A), dtype=bool)
         self.values = np.where(self.terminal, self.goal_value, v_max)
         self.reach = np.where(self.terminal, 1.0, self.reach_unknown)  # E[gamma^T] of reaching the goal
-        self._clear_pending()
-        # (factor key or "reward", local action) -> (source, states sorted by parent value, where each
-        # value's run starts, which values occur: see _inverse_of)
-        self._inverse: dict[tuple[Any, int], tuple[Any, np.ndarray, np.ndarray, bytes]] = {}
-        # per row of the parent values, its sort (see _sort_table): the uses that read one row
-        # (every action of a node whose parents are all its features) share it
-        self._sorts: tuple[Any, ...] | None = None
-        self._sorts_compiled: NodeSorts | None = None
         self._replanner: tuple[Any, ...] | None = None  # (kernel, bundle, sorts, replan_rows compiled for them)
         self.version = 0  # bumped by every re-plan, so caches of this node's policy can tell
         self._planned_copy: tuple[tuple[int, int], NodeModel] | None = None  # see planned()
@@ -928,9 +858,9 @@ class NodeModel:
         self._stack_use = np.array([[u for _, u in per] for per in uses], dtype=np.int64).reshape(len(self.actions), len(self.components))
         self.reward_index = [views[u] for u in reward_rows]
         self._reward_use = np.array(reward_rows, dtype=np.int64)
-        self._set_of_view = {id(view): (u, view) for u, view in enumerate(views)}  # a view -> its row (see _sort_of)
-        self._set_of_use = {(key, j): u for j, per in enumerate(uses) for key, u in per}  # a use (see _inverse_of) -> its row
-        self._set_of_use.update({("reward", j): u for j, u in enumerate(reward_rows)})
+        set_of_use = {(key, j): u for j, per in enumerate(uses) for key, u in per}  # a use -> its row
+        set_of_use.update({("reward", j): u for j, u in enumerate(reward_rows)})
+        self.marked = RowMarks(self._stack, views, set_of_use, len(self.actions))  # the rows waiting for re-assembly
 
     def _component_offsets(self, h: Hierarchy) -> None:
         """What each value of each component adds to the node state index (its features'
@@ -968,149 +898,39 @@ class NodeModel:
         """Vectorized :meth:`state_index` for feature vectors [N, n_features]."""
         return states[:, list(self.features)].astype(np.int64) @ self.strides
 
-    # -- change notifications --------------------------------------------------------------
+    # -- change notifications (sb3_csrl.marks) ------------------------------------------------
 
     def factor_changed(self, key: tuple[int, int], parent: int) -> None:
         """A count row in use changed (``parent``: its value over the features in use): mark
         the node rows that read it (the default-action model is shared: several actions)."""
         source = self.model.sources[key]
         for j, index in self._uses.get(key, ()):
-            self._mark_value(j, (key, j), source, index, parent)
+            self.marked.mark_value(j, (key, j), source, index, parent)
 
     def factor_replaced(self, key: tuple[int, int]) -> None:
         """Planning reads another parent subset for ``key``: mark every row that reads it."""
         for j, _ in self._uses.get(key, ()):
-            self._mark(j, np.arange(self.n_states, dtype=np.int64))
+            self.marked.mark_states(j, np.arange(self.n_states, dtype=np.int64))
 
     def reward_changed(self, action: int, parent: int) -> None:
         """A reward row changed: mark the node rows of that action that read it."""
         j = self.action_slot.get(action)
         if j is not None:
-            self._mark_value(j, ("reward", j), None, self.reward_index[j], parent)
-
-    def _inverse_of(self, use: tuple[Any, int], source: Any, index: np.ndarray) -> tuple[Any, np.ndarray, np.ndarray, bytes]:
-        """``(source, order, starts, occupied)``: the node states sorted by their parent value
-        (``index`` as ``source`` projects it; stable, so ascending within a value), where each
-        value's run starts, and per value whether any state has it (one byte: what marking
-        reads), built once per source, so that marking costs the rows marked, not a scan of
-        every state (MiniGrid's nodes have millions)."""
-        entry = self._inverse.get(use)
-        if entry is None or entry[0] is not source:
-            if entry is not None:  # another source (parent learning changed the parents): its marks first
-                self._resolve_marks(use, entry)
-            values = index if source is None else source.project(index)
-            held = self._set_of_view.get(id(values))
-            if held is not None and held[1] is values:  # a row of the parent values read as it is: its sort is shared
-                table = self._sort_table()
-                order, starts, occupied = table[0][held[0]], table[1][held[0]], table[2][held[0]]
-            else:  # a projection (an accepted parent subset's values): a new array each time
-                order, starts, occupied = _sort_by_value(values)
-            entry = self._inverse[use] = (source, order, starts, occupied)
-        return entry
-
-    def _sort_table(self) -> tuple[np.ndarray, list[np.ndarray], list[bytes], np.ndarray, np.ndarray]:
-        """For every row of the node's parent values (:attr:`_stack`), what :meth:`_inverse_of`
-        gives: the states sorted by value [rows, S], each value's run starts and which values
-        occur; then the starts of all rows as one array and where each row's begin in it.
-        Built at once at the first mark (the compiled re-plan reads them all)."""
-        if self._sorts is None:
-            order = np.argsort(self._stack, axis=1, kind="stable")
-            starts, occupied = [], []
-            for values, row_order in zip(self._stack, order):
-                _, row_starts, row_occupied = _sort_by_value(values, row_order)
-                starts.append(row_starts.astype(np.int64, copy=False))
-                occupied.append(row_occupied)
-            starts_at = np.cumsum([0] + [len(st) for st in starts]).astype(np.int64)
-            flat = np.concatenate(starts)
-            starts = [flat[starts_at[u] : starts_at[u + 1]] for u in range(len(starts))]  # views: one copy of each
-            self._sorts = (order, starts, occupied, flat, starts_at)
-        return self._sorts
-
-    def _sorts_bundle(self) -> NodeSorts:
-        """:meth:`_sort_table` as :func:`replan_rows` reads it."""
-        if self._sorts_compiled is None:
-            order, _, _, flat, starts_at = self._sort_table()
-            self._sorts_compiled = NodeSorts(order, flat, starts_at)
-        return self._sorts_compiled
-
-    def _mark_value(self, j: int, use: tuple[Any, int], source: Any, index: np.ndarray, parent: int) -> None:
-        """Mark the states (local action ``j``) whose parent value under ``use`` is ``parent``:
-        kept as the pair, resolved into states at the next plan, so that a row changing again
-        and again before it costs nothing more."""
-        entry = self._inverse.get(use)
-        if entry is None or entry[0] is not source:
-            entry = self._inverse_of(use, source, index)
-        occupied = entry[3]
-        if parent < len(occupied) and occupied[parent]:
-            self.marks += 1
-            self._pending_values[j].add((use, parent))
-            self._has_dirty = True
-
-    def _resolve_marks(self, use: tuple[Any, int], entry: tuple[Any, np.ndarray, np.ndarray, bytes]) -> None:
-        """Turn the pending ``(use, parent value)`` pairs into states while ``entry`` (the sort
-        they were marked under) still says which states a value means."""
-        j = use[1]
-        pairs = [pair for pair in self._pending_values[j] if pair[0] == use]
-        _, order, starts, _ = entry
-        for pair in pairs:
-            self._pending_values[j].discard(pair)
-            self._mark(j, order[starts[pair[1]] : starts[pair[1] + 1]])
-
-    def _mark(self, j: int, states: np.ndarray) -> None:
-        if len(states):
-            self.marks += 1
-            rows = self._pending[j]
-            rows.append(states)
-            if len(rows) > 64:  # a node not planned for long: keep its marks one array, at most its states
-                self._pending[j] = [sorted_union(rows)]
-            self._has_dirty = True
-
-    def _pending_states(self, j: int) -> np.ndarray:
-        """The states marked for local action ``j``, ascending, each once."""
-        rows = list(self._pending[j])
-        pairs = self._pending_values[j]
-        if len(pairs) <= 8:  # the common case: a few runs, sliced
-            for use, parent in pairs:
-                _, order, starts, _ = self._inverse[use]
-                rows.append(order[starts[parent] : starts[parent + 1]])
-        else:  # per use, the runs of all its marked values gathered at once
-            parents_of: dict[tuple[Any, int], list[int]] = {}
-            for use, parent in pairs:
-                parents_of.setdefault(use, []).append(parent)
-            for use, parents in parents_of.items():
-                _, order, starts, _ = self._inverse[use]
-                values = np.array(parents, dtype=np.int64)
-                first, length = starts[values], starts[values + 1] - starts[values]
-                ends = np.cumsum(length)
-                rows.append(order[np.repeat(first - ends + length, length) + np.arange(ends[-1])])
-            if len(rows) == 1:
-                return np.sort(rows[0])  # one use's runs: disjoint (a state has one parent value), so only sorted
-        return rows[0] if len(rows) == 1 else sorted_union(rows) if rows else np.empty(0, dtype=np.int64)
-
-    def _clear_pending(self) -> None:
-        self._pending = [[] for _ in self.actions]  # per local action: state arrays to re-assemble
-        if not hasattr(self, "_pending_values"):  # and (use, parent value) pairs whose states are; emptied in place
-            self._pending_values: list[set[tuple[Any, int]]] = [set() for _ in self.actions]  # (the model's marks hold them)
-        for pairs in self._pending_values:
-            pairs.clear()
-        self._has_dirty = False
+            self.marked.mark_value(j, ("reward", j), None, self.reward_index[j], parent)
 
     @property
     def dirty(self) -> bool:
         """Some rows wait for re-assembly (the next :meth:`plan`)."""
-        return self._has_dirty
+        return self.marked.dirty
 
     def pending_rows(self) -> np.ndarray:
         """(local action, state) pairs [n, 2] marked for re-assembly at the next plan."""
-        out = [np.column_stack([np.full(len(st), j, dtype=np.int64), st]) for j in range(len(self.actions)) if len(st := self._pending_states(j))]
-        return np.concatenate(out).astype(np.int64) if out else np.empty((0, 2), dtype=np.int64)
+        return self.marked.rows()
 
     def mark_pending(self, rows: np.ndarray) -> None:
         """Mark (local action, state) pairs [n, 2] for re-assembly (a loaded node continues
         with the pending changes of the saved one)."""
-        rows = np.asarray(rows, dtype=np.int64).reshape(-1, 2)
-        for j in np.unique(rows[:, 0]).tolist():
-            self._mark(j, np.unique(rows[rows[:, 0] == j, 1]))
+        self.marked.mark_rows(rows)
 
     # -- assembly (Theorem 1) and planning -----------------------------------------------------
 
@@ -1251,8 +1071,7 @@ class NodeModel:
         """A copy or a pickle leaves the compiled kernel out (numba's objects neither pickle nor
         copy); the copy builds its own at its first plan."""
         state = self.__dict__.copy()
-        state["_kernel_of"] = state["_assembly"] = state["_assembly_for"] = state["_assembler"] = None
-        state["_sorts_compiled"] = state["_replanner"] = None
+        state["_kernel_of"] = state["_assembly"] = state["_assembly_for"] = state["_assembler"] = state["_replanner"] = None
         return state
 
     def _reset_links(self) -> None:
@@ -1261,15 +1080,16 @@ class NodeModel:
 
     def plan(self) -> None:
         """Bring the values up to date with the counts, re-planning only what changed."""
-        if not self._has_dirty:
+        marked = self.marked
+        if not marked.dirty:
             return
         start = time.perf_counter()
         bundle = self._assembly_arguments()
-        if bundle is not None and not any(self._pending):  # only marked values: one compiled call
+        if bundle is not None and not any(marked.states):  # only marked values: one compiled call
             self._replan_compiled(bundle)
         else:
             self._replan_rows()
-        self._has_dirty = False
+        marked.dirty = False
         self.replans += 1
         self.version += 1
         self.planning_time += time.perf_counter() - start
@@ -1277,13 +1097,11 @@ class NodeModel:
     def _replan_rows(self) -> None:
         """:meth:`plan`'s re-assembly and value iteration, action by action (the numpy
         assembly, or states marked one by one: after loading, a parent subset switched)."""
-        seeds = []
+        seeds, marked = [], self.marked
         for j in range(len(self.actions)):
-            if not (self._pending[j] or self._pending_values[j]):
+            if not (marked.states[j] or marked.values[j]):
                 continue  # no marks for this action (most actions of most plans)
-            states = self._pending_states(j)
-            self._pending[j] = []
-            self._pending_values[j].clear()
+            states = marked.take_states(j)
             if len(states):
                 self._assemble(j, states)
                 seeds.append(states)
@@ -1297,14 +1115,8 @@ class NodeModel:
         solved; where an action's rows need a wider branching, the node widens and the call
         goes on from that action, as :meth:`_assemble` would (relinking a row again would
         reorder the predecessor lists, and with them value iteration's queue)."""
-        set_of_use, flat = self._set_of_use, []
-        for j, pairs in enumerate(self._pending_values):
-            if pairs:
-                for use, parent in pairs:
-                    flat += (j, set_of_use[use], parent)
-                pairs.clear()  # a planned view has its own sets (see planned)
-        marked = np.array(flat, dtype=np.int64).reshape(-1, 3)
-        sorts = self._sorts_bundle()
+        marked = self.marked.take_values()
+        sorts = self.marked.compiled_sorts()
         first = 0
         while True:
             kernel = self._kernel()
@@ -1326,7 +1138,7 @@ class NodeModel:
         everything = np.arange(self.n_states, dtype=np.int64)
         for j in range(len(self.actions)):
             self._assemble(j, everything)
-        self._clear_pending()
+        self.marked.clear()
         self._planned_copy = None
         self._solve(everything)
         self.version += 1
@@ -1350,7 +1162,7 @@ class NodeModel:
         """Greedy primitive action of this node at a full feature vector (``index``: its
         :meth:`state_index`, if the caller has it), planning first (Algorithm 1, lines 22-24:
         the learner's path)."""
-        if self._has_dirty:
+        if self.marked.dirty:
             self.plan()
         kernel = self._kernel()
         if index is None:
@@ -1362,7 +1174,7 @@ class NodeModel:
         itself when nothing is pending, else a planned copy (kept until the model or the node
         changes). The query path (``predict``, evaluation) reads this, so that the learner
         plans only when it acts, as it would without queries."""
-        if not self._has_dirty:
+        if not self.marked.dirty:
             return self
         key = (self.model.version, self.version)
         if self._planned_copy is not None and self._planned_copy[0] == key:
@@ -1370,8 +1182,7 @@ class NodeModel:
         view = copy.copy(self)
         for name in ("nxt", "prob", "reward", "known", "values", "reach"):
             setattr(view, name, getattr(self, name).copy())
-        view._pending = [list(rows) for rows in self._pending]
-        view._pending_values = [set(values) for values in self._pending_values]
+        view.marked = self.marked.copy()
         view.links = planning.Predecessors(*(array.copy() for array in self.links))
         view._planned_copy = None
         view.plan()

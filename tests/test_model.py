@@ -856,9 +856,9 @@ def test_actions_with_the_same_parents_share_one_parent_index_and_one_sort():
         node.reward_changed(a, 4)  # the reward row of parent value 4 changed
     rows = node.pending_rows()
     assert rows.tolist() == [[0, 4], [1, 4]]  # the one state whose parents {x, y} read 4, for each action
-    order = node._sort_table()[0]
-    assert len(order) == 1 and len(node._inverse) == 2  # one sort, of the one parent set, served both actions' uses
-    assert all(np.shares_memory(entry[1], order) for entry in node._inverse.values())
+    order = node.marked.sort_table()[0]
+    assert len(order) == 1 and len(node.marked._inverse) == 2  # one sort, of the one parent set, served both actions' uses
+    assert all(np.shares_memory(entry[1], order) for entry in node.marked._inverse.values())
 
 
 def test_marks_made_under_one_parent_subset_survive_a_switch_to_another():
@@ -881,8 +881,8 @@ def test_marks_made_under_one_parent_subset_survive_a_switch_to_another():
     node.rebuild()
     (key, index), *_ = node.parent_index[0]
     full, coarse = Projection(np.arange(6)), Projection(np.arange(6) % 2)  # parent value 5, then 2 values
-    node._mark_value(0, (key, 0), full, index, 5)  # marked under the full parents: the state with value 5
-    node._mark_value(0, (key, 0), coarse, index, 0)  # the parents changed: value 0 of the new subset
+    node.marked.mark_value(0, (key, 0), full, index, 5)  # marked under the full parents: the state with value 5
+    node.marked.mark_value(0, (key, 0), coarse, index, 0)  # the parents changed: value 0 of the new subset
     expected = np.flatnonzero(index == 5).tolist() + np.flatnonzero(index % 2 == 0).tolist()
     assert node.pending_rows()[:, 1].tolist() == sorted(set(expected))
 
@@ -909,9 +909,9 @@ def test_pending_states_are_the_states_of_the_marked_values_ascending_each_once(
         else:
             index, use, source = node.reward_index[j], ("reward", j), None
         parent = int(rng.choice(index))
-        node._mark_value(j, use, source, index, parent)  # (marked in no particular order)
+        node.marked.mark_value(j, use, source, index, parent)  # (marked in no particular order)
         expected.setdefault(j, set()).update(np.flatnonzero(index == parent).tolist())
     for j in range(len(node.actions)):
-        states = node._pending_states(j)
+        states = node.marked.pending_states(j)
         assert states.dtype == np.int64
         assert states.tolist() == sorted(expected.get(j, ())), j

@@ -372,6 +372,16 @@ def test_optimal_return_n1_matches_one_object_exact_model():
     assert optimal_return([[5, Y, DELIVERED, R]]).tolist() == [0.0]
 
 
+def _outcomes(env: PickupPlaceNEnv, s: np.ndarray) -> list[tuple[np.ndarray, float, bool]]:
+    """``(next state, reward, terminated)`` of every action from state ``s`` through ``env.step``."""
+    outcomes = []
+    for a in range(env.action_space.n):
+        env.set_state(s)
+        obs, reward, terminated, _, _ = env.step(a)
+        outcomes.append((obs, reward, terminated))
+    return outcomes
+
+
 def _reachable_tables(env: PickupPlaceNEnv, start: np.ndarray):
     """Every state reachable from ``start`` (BFS over ``env.step``) and its transition table."""
     index = {tuple(start.tolist()): 0}
@@ -379,9 +389,7 @@ def _reachable_tables(env: PickupPlaceNEnv, start: np.ndarray):
     while frontier:
         s = frontier.pop()
         row = []
-        for a in range(env.action_space.n):
-            env.set_state(s)
-            obs, reward, terminated, _, _ = env.step(a)
+        for obs, reward, terminated in _outcomes(env, s):
             key = tuple(obs.tolist())
             if key not in index:
                 index[key] = len(index)
@@ -470,11 +478,7 @@ def test_optimal_return_is_achieved_by_lookahead(n, seed):
     total, steps = 0.0, 0
     while True:
         s = env.get_state()
-        outcomes = []
-        for a in range(env.action_space.n):
-            env.set_state(s)
-            obs, reward, terminated, _, _ = env.step(a)
-            outcomes.append((obs, reward, terminated))
+        outcomes = _outcomes(env, s)
         succ = np.array([o for o, _, _ in outcomes])
         q = np.array([r for _, r, _ in outcomes]) + np.where([t for _, _, t in outcomes], 0.0, optimal_return(succ))
         assert q.max() == optimal_return(s[None])[0]  # Bellman optimality at every visited state
@@ -494,10 +498,7 @@ def test_optimal_return_n8_bellman():
     env.reset(seed=0)
     states = np.concatenate([sample_start_states(8, 2, 0), random_states(8, 2, np.random.default_rng(8))])
     for s in states:
-        outcomes = []
-        for a in range(env.action_space.n):
-            env.set_state(s)
-            outcomes.append(env.step(a))
+        outcomes = _outcomes(env, s)
         succ = np.array([o[0] for o in outcomes])
         q = np.array([o[1] for o in outcomes]) + np.where([o[2] for o in outcomes], 0.0, optimal_return(succ))
         assert q.max() == optimal_return(s[None])[0]
