@@ -698,9 +698,8 @@ def count_step(action, step, reward, terminated, bundle):
 
     ``step`` holds the state's feature values, then the next state's; ``bundle`` (a
     :class:`CountArguments`) the plan, the thresholds and the stores' arrays, each field read
-    where it is used. The helpers above are inlined: a compiled call with array arguments
-    acquires and releases every array it is given (two atomic operations each), and those were
-    two thirds of a step's count."""
+    where it is used, and the helpers above are inlined: numba acquires and releases every
+    array a variable or an argument holds (see :func:`named_bundle`)."""
     b = bundle  # its fields read where they are used (see CountArguments)
     half = step.shape[0] // 2
     state, next_state = step[:half], step[half:]
@@ -785,16 +784,17 @@ def _unliteral_fields(self, fields):
     return tuple((name, types.unliteral(t)) for name, t in fields)
 
 
-def named_bundle(name: str, fields: tuple[str, ...], doc: str, module: str = __name__) -> tuple[type, type]:
+def named_bundle(name: str, fields: tuple[str, ...], doc: str) -> tuple[type, type]:
     """A compiled object with the named ``fields`` (a numba structref's proxy class) and its
-    numba type class, both named in ``module`` (numba's cache finds a type by its class's
-    name: assign them there under these names). Kernels read each field where they use it: arrays unpacked at a kernel's top stay
-    referenced across its loops and early returns, and numba then keeps their reference
-    counting (two atomic operations per array and call: about half of :func:`count_step`'s
-    time when it read a tuple). ``name(*values)`` builds one, in the order of ``fields``; with
-    ``NUMBA_DISABLE_JIT=1`` a plain object (the kernels run as Python and read attributes)."""
+    numba type class, both named in this module (numba's cache finds a type by its class's
+    name: assign them here under these names). Kernels read each field where they use it:
+    arrays unpacked at a kernel's top stay referenced across its loops and early returns, and
+    numba then keeps their reference counting (two atomic operations per array and call: about
+    half of :func:`count_step`'s time when it read a tuple). ``name(*values)`` builds one, in
+    the order of ``fields``; with ``NUMBA_DISABLE_JIT=1`` a plain object (the kernels run as
+    Python and read attributes)."""
     type_class = type(f"{name}Type", (types.StructRef,), {
-        "__module__": module, "__qualname__": f"{name}Type", "__doc__": f"Numba's type of :class:`{name}`.",
+        "__module__": __name__, "__qualname__": f"{name}Type", "__doc__": f"Numba's type of :class:`{name}`.",
         "preprocess_fields": _unliteral_fields,
     })
     structref.register(type_class)
@@ -807,7 +807,7 @@ def named_bundle(name: str, fields: tuple[str, ...], doc: str, module: str = __n
         return cls.construct(values)
 
     proxy = type(name, (structref.StructRefProxy,), {
-        "__module__": module, "__qualname__": name, "__doc__": doc, "__new__": __new__, "fields": fields,
+        "__module__": __name__, "__qualname__": name, "__doc__": doc, "__new__": __new__, "fields": fields,
     })
     structref.define_constructor(proxy, type_class, list(fields))
     structref.define_boxing(type_class, proxy)

@@ -40,7 +40,7 @@ from sb3_csrl.counts import (  # noqa: F401  (read through this module too; the 
 )
 from sb3_csrl.conditions import pseudo_reward_values
 from sb3_csrl.hierarchy import Hierarchy, condition_mask, mixed_radix
-from sb3_csrl.marks import RowMarks, sorted_union  # noqa: F401  (sorted_union: read through this module too)
+from sb3_csrl.marks import RowMarks
 from sb3_csrl.parents import FactorParents, FactorSource, ParentLearning, factor_source
 
 
@@ -1090,6 +1090,7 @@ class NodeModel:
         else:
             self._replan_rows()
         marked.dirty = False
+        self._planned_copy = None
         self.replans += 1
         self.version += 1
         self.planning_time += time.perf_counter() - start
@@ -1105,7 +1106,6 @@ class NodeModel:
             if len(states):
                 self._assemble(j, states)
                 seeds.append(states)
-        self._planned_copy = None
         if seeds:
             self._solve(seeds[0] if len(seeds) == 1 else np.concatenate(seeds))
 
@@ -1115,23 +1115,22 @@ class NodeModel:
         solved; where an action's rows need a wider branching, the node widens and the call
         goes on from that action, as :meth:`_assemble` would (relinking a row again would
         reorder the predecessor lists, and with them value iteration's queue)."""
-        marked = self.marked.take_values()
+        triples = self.marked.take_values()
         sorts = self.marked.compiled_sorts()
         first = 0
         while True:
             kernel = self._kernel()
             held = self._replanner
             if held is None or held[0] is not kernel or held[1] is not bundle or held[2] is not sorts:  # compiled for their types
-                call = compiled_entry(replan_rows, kernel, bundle, sorts, marked, first, self.m_local, self.tol, _ALL_BACKUPS)
+                call = compiled_entry(replan_rows, kernel, bundle, sorts, triples, first, self.m_local, self.tol, _ALL_BACKUPS)
                 held = self._replanner = (kernel, bundle, sorts, call)
-            changes, backups, first = held[3](kernel, bundle, sorts, marked, first, self.m_local, self.tol, _ALL_BACKUPS)
+            changes, backups, first = held[3](kernel, bundle, sorts, triples, first, self.m_local, self.tol, _ALL_BACKUPS)
             if changes >= 0:
                 break
             self.known_changes += backups  # what the actions assembled before the one that needs room changed
             self._widen(-changes)
         self.known_changes += changes
         self.backups += backups
-        self._planned_copy = None
 
     def rebuild(self) -> None:
         """Assemble every row from the counts and solve from scratch (after loading)."""
